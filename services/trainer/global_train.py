@@ -414,23 +414,66 @@ def read_run(run: Path) -> dict[str, Any]:
             "progress": [r for r in recs if r["type"] == "progress"], "eval": ev}
 
 
+def group_by_algo(data: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Runs per algorithm, in the order first seen (several runs of one algorithm are seeds)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for d in data:
+        groups.setdefault(d["algo"], []).append(d)
+    return groups
+
+
+def figure7_summary(groups: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per algorithm and evaluation row: the success of each seed's run and their mean (Figure 7's
+    comparison; one seed of RL is an anecdote, so the order is read from the mean)."""
+    out: dict[str, dict[str, Any]] = {}
+    for algo, runs in groups.items():
+        rows: dict[str, Any] = {}
+        for d in runs:
+            if not d["eval"]:
+                continue
+            for key, ev in d["eval"]["evals"].items():
+                res = ev["results"]
+                ok = sum(r["status"] == "ok" for r in res) / max(1, len(res))
+                rows.setdefault(key, {"per_seed": [], "targets": 0})
+                rows[key]["per_seed"].append(round(ok, 4))
+                rows[key]["targets"] += len(res)
+        for r in rows.values():
+            r["mean"] = round(float(np.mean(r["per_seed"])), 4)
+        out[algo] = rows
+    return out
+
+
+def _band(ax, runs: list[dict[str, Any]], key: str, label: str) -> None:
+    """Mean over the runs (seeds) of one algorithm, with the min-max band when there are several."""
+    series = [[(p["step"], p[key]) for p in d["progress"] if key in p] for d in runs]
+    series = [s for s in series if s]
+    if not series:
+        return
+    n = min(len(s) for s in series)
+    steps = np.array([x for x, _ in series[0][:n]])
+    vals = np.array([[y for _, y in s[:n]] for s in series])
+    line, = ax.plot(steps, vals.mean(axis=0), label=label if len(series) == 1 else f"{label} ({len(series)} seeds)")
+    if len(series) > 1:
+        ax.fill_between(steps, vals.min(axis=0), vals.max(axis=0), color=line.get_color(), alpha=0.2)
+
+
 def plot_runs(runs: list[Path], out: Path) -> list[Path]:
     """Figure 8 (reward and loss per algorithm over training) and Figure 7 (reached / failed
-    targets on the map per algorithm) from run folders. Returns the PNG paths."""
+    targets on the map per algorithm) from run folders; several runs of one algorithm are taken as
+    seeds (curves: mean and min-max band; targets: pooled). Also writes ``figure7_summary.json``.
+    Returns the PNG paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    data = [read_run(Path(r)) for r in runs]
+    groups = group_by_algo([read_run(Path(r)) for r in runs])
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
-    for d in data:
-        pr = [p for p in d["progress"] if "return_mean" in p]
-        ax1.plot([p["step"] for p in pr], [p["return_mean"] for p in pr], label=d["algo"])
-        pl = [p for p in d["progress"] if "loss" in p]
-        ax2.plot([p["step"] for p in pl], [p["loss"] for p in pl], label=d["algo"])
-        ax3.plot([p["step"] for p in pr], [p["success_rate"] for p in pr], label=d["algo"])
+    for algo, g in groups.items():
+        _band(ax1, g, "return_mean", algo)
+        _band(ax2, g, "loss", algo)
+        _band(ax3, g, "success_rate", algo)
     ax1.set(title="(a) episode return", xlabel="environment steps", ylabel="mean return")
     ax2.set(title="(b) critic loss (SAC, DDPG: MSE; DQN: Huber)", xlabel="environment steps", ylabel="loss",
             yscale="log")
@@ -444,34 +487,44 @@ def plot_runs(runs: list[Path], out: Path) -> list[Path]:
     fig.savefig(f8, dpi=120)
     plt.close(fig)
 
-    with_eval = [d for d in data if d["eval"]]
     paths = [f8]
+    with_eval = {a: [d for d in g if d["eval"]] for a, g in groups.items()}
+    with_eval = {a: g for a, g in with_eval.items() if g}
     if with_eval:
-        # row 1: the planner as run (post-pass, K tries, no fallback); row 2, when evaluated: the
-        # policy alone (one deterministic rollout), closest to the paper's Figure 7
-        rows = [("", "planner")] + ([(":policy_alone", "policy alone")]
-                                    if all(f"{d['world']}:policy_alone" in d["eval"]["evals"] for d in with_eval) else [])
-        fig, axes = plt.subplots(len(rows), len(with_eval), figsize=(5.5 * len(with_eval), 3.4 * len(rows)), squeeze=False)
-        for i, (suffix, label) in enumerate(rows):
-            for ax, d in zip(axes[i], with_eval, strict=True):
-                world = d["world"]
-                grid, start = world_grid(world)
-                xmin, ymin, xmax, ymax = grid.bounds
-                ax.imshow(grid.data == 100, origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="Greys")
-                res = d["eval"]["evals"][world + suffix]["results"]
-                ok = np.array([r["goal"] for r in res if r["status"] == "ok"]).reshape(-1, 2)
-                bad = np.array([r["goal"] for r in res if r["status"] != "ok"]).reshape(-1, 2)
-                ax.scatter(ok[:, 0], ok[:, 1], s=6, c="tab:green", label=f"reached ({len(ok)})")
-                ax.scatter(bad[:, 0], bad[:, 1], s=10, c="tab:red", marker="x", label=f"failed ({len(bad)})")
-                ax.plot(*start, "b*", ms=12)
-                ax.set(title=f"{d['algo']} ({label}): {len(ok) / max(1, len(res)):.1%} of {len(res)}")
-                ax.legend(loc="upper right", fontsize=7)
-        fig.tight_layout()
-        f7 = out / "figure7_targets.png"
-        fig.savefig(f7, dpi=120)
-        plt.close(fig)
-        paths.append(f7)
+        summary = figure7_summary(with_eval)
+        (out / "figure7_summary.json").write_text(json.dumps(summary, indent=1))
+        paths.append(_figure7(with_eval, summary, out, plt))
     return paths
+
+
+def _figure7(groups: dict[str, list[dict[str, Any]]], summary: dict[str, dict[str, Any]], out: Path, plt) -> Path:
+    # row 1: the planner as run (post-pass, K tries, no fallback); row 2, when evaluated: the
+    # policy alone (one deterministic rollout), closest to the paper's Figure 7
+    runs = [d for g in groups.values() for d in g]
+    rows = [("", "planner")] + ([(":policy_alone", "policy alone")]
+                                if all(f"{d['world']}:policy_alone" in d["eval"]["evals"] for d in runs) else [])
+    fig, axes = plt.subplots(len(rows), len(groups), figsize=(5.5 * len(groups), 3.4 * len(rows)), squeeze=False)
+    for i, (suffix, label) in enumerate(rows):
+        for ax, (algo, g) in zip(axes[i], groups.items(), strict=True):
+            world = g[0]["world"]
+            grid, start = world_grid(world)
+            xmin, ymin, xmax, ymax = grid.bounds
+            ax.imshow(grid.data == 100, origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="Greys")
+            res = [r for d in g for r in d["eval"]["evals"][world + suffix]["results"]]
+            ok = np.array([r["goal"] for r in res if r["status"] == "ok"]).reshape(-1, 2)
+            bad = np.array([r["goal"] for r in res if r["status"] != "ok"]).reshape(-1, 2)
+            ax.scatter(ok[:, 0], ok[:, 1], s=6, c="tab:green", label=f"reached ({len(ok)})")
+            ax.scatter(bad[:, 0], bad[:, 1], s=10, c="tab:red", marker="x", label=f"failed ({len(bad)})")
+            ax.plot(*start, "b*", ms=12)
+            row = summary[algo][world + suffix]
+            seeds = "" if len(g) == 1 else f"\n{len(g)} seeds: " + " / ".join(f"{x:.1%}" for x in row["per_seed"])
+            ax.set(title=f"{algo} ({label}): {row['mean']:.1%} of {len(res)}{seeds}")
+            ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    f7 = out / "figure7_targets.png"
+    fig.savefig(f7, dpi=120)
+    plt.close(fig)
+    return f7
 
 
 if __name__ == "__main__":  # python -m services.trainer.global_train RUN_DIR... OUT_DIR

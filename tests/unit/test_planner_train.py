@@ -35,3 +35,20 @@ def test_short_training_run_writes_everything_and_its_weights_plan(tmp_path, alg
 def test_unknown_algorithm_is_a_value_error(tmp_path):
     with pytest.raises(ValueError, match="unknown algorithm"):
         train("ppo", steps=10, out=tmp_path)
+
+
+def _fake_run(algo: str, oks: list[bool]) -> dict:
+    res = [{"status": "ok" if ok else "collision", "goal": [0.0, 0.0]} for ok in oks]
+    return {"algo": algo, "world": "map8x4", "progress": [], "eval": {"evals": {"map8x4:policy_alone": {"results": res}}}}
+
+
+def test_seeds_of_one_algorithm_are_grouped_and_averaged_for_figure7():
+    from services.trainer.global_train import figure7_summary, group_by_algo
+
+    runs = [_fake_run("sac", [True] * 4), _fake_run("dqn", [True, False, False, False]),
+            _fake_run("sac", [True, True, True, False])]
+    groups = group_by_algo(runs)
+    assert list(groups) == ["sac", "dqn"] and len(groups["sac"]) == 2
+    s = figure7_summary(groups)
+    assert s["sac"]["map8x4:policy_alone"] == {"per_seed": [1.0, 0.75], "targets": 8, "mean": 0.875}
+    assert s["dqn"]["map8x4:policy_alone"]["mean"] == 0.25
