@@ -153,9 +153,12 @@ class WaypointFollower:
                 v = min(v, self._braking_speed(scan, ranges))
             if wanted - v > 0.05 and v < 0.05:
                 w = self._spin_recovery(odom, w)
-        if movers:
+        trail = self.tracker.trail() if c.dynamic_avoidance else np.zeros((0, 3))
+        if movers or len(trail):
             static = self.tracker.points[~self.tracker.moving_mask]
-            v, w = self.shield.filter((v, w), (odom.x, odom.y, odom.theta), (odom.v, odom.w), movers, static)
+            goal = (float(self.points[-1][0]), float(self.points[-1][1]))
+            v, w = self.shield.filter((v, w), (odom.x, odom.y, odom.theta), (odom.v, odom.w), movers, static,
+                                      trail, goal)
         return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq), self._status(scan.stamp, odom))
 
     def _front_min(self, scan: LaserScan, ranges: np.ndarray) -> float:

@@ -18,6 +18,14 @@ controller, as Nav2's collision monitor does, and works from the laser scan and 
    the command nearest the wanted one that stays clear and does not close on a static return; if
    none stays clear, the one that meets the mover latest (for a forward-only robot, waiting in a
    mover's lane is the worst choice there is).
+3. Two commitments per command. Each command is rolled out held for ``commit`` s then a stop,
+   and held for ``cross_commit`` s (the whole horizon); it is clear when either rollout is. With
+   the short one alone, crossing a lane ahead of a mover looks unsafe at every step (the rollout
+   stops in the lane), so the robot edged up to lanes and waited at their edge, where the mover
+   came back and hit it. Holding on is what a person crossing a road does.
+4. Lanes. The tracker remembers every cell a confirmed mover was seen in (:meth:`MoverTracker.trail`);
+   no rollout may come to rest within reach of that lane memory (except at the goal), because a
+   mover out of sight, or about to turn back at the end of its lane, is still a mover there.
 """
 
 from __future__ import annotations
@@ -47,6 +55,7 @@ class MoverConfig:
     min_speed: float = 0.08        # m/s
     forget: float = 0.5            # s a track survives unseen ...
     forget_mover: float = 3.0      # ... or a confirmed mover, predicted on, while out of sight
+    trail_cell: float = 0.1        # m: grid of the lane memory (where confirmed movers have been)
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,8 @@ class ShieldConfig:
     accel_w: float = 2.0
     n_v: int = 6
     n_w: int = 9
+    lanes: bool = True             # do not stop within reach of a remembered mover lane ...
+    cross_commit: float = 4.5      # ... but cross one by holding a command this long (s; 4.5 = the horizon)
     w_weight: float = 0.2          # cost of deviating in w relative to v (per unit range)
 
 
@@ -116,10 +127,12 @@ class MoverTracker:
         self.tracks: list[_Track] = []
         self.points = np.zeros((0, 2))       # this scan's world points (within sense_range)
         self.moving_mask = np.zeros(0, bool)  # which of them belong to a moving segment
+        self._trail: dict[tuple[int, int], float] = {}  # cell -> largest mover radius seen there
 
     def reset(self) -> None:
         self._history.clear()
         self.tracks = []
+        self._trail = {}
         self.points = np.zeros((0, 2))
         self.moving_mask = np.zeros(0, bool)
 
@@ -139,6 +152,19 @@ class MoverTracker:
                 self.moving_mask[span] = True
         self._match(stamp, [seg for seg, _ in found], (x, y, theta), r, angle_min, angle_increment)
         return self.movers(stamp)
+
+    def trail(self) -> np.ndarray:
+        """The lane memory [k, 3]: (x, y, radius) of every cell a confirmed mover was seen in this
+        episode. Movers here run along fixed lanes (and people along habitual ones): where one has
+        been, one may come again, however long it has been out of sight."""
+        if not self._trail:
+            return np.zeros((0, 3))
+        c = self.cfg.trail_cell
+        return np.array([((i + 0.5) * c, (j + 0.5) * c, r) for (i, j), r in self._trail.items()])
+
+    def _remember(self, t: _Track) -> None:
+        key = (int(math.floor(t.center[0] / self.cfg.trail_cell)), int(math.floor(t.center[1] / self.cfg.trail_cell)))
+        self._trail[key] = max(self._trail.get(key, 0.0), t.radius)
 
     def movers(self, stamp: float | None = None) -> list[Mover]:
         """Confirmed movers at ``stamp`` (a track not seen since is moved on at its velocity)."""
@@ -230,6 +256,8 @@ class MoverTracker:
             # a track stays a mover (its speed still decides whether it matters)
             best.confirmed = best.confirmed or best.moving_hits >= c.min_hits
             best.center, best.stamp = center, stamp
+            if best.confirmed and float(np.hypot(*best.velocity)) >= c.min_speed:
+                self._remember(best)
             kept.append(best)
         for t in free:  # not seen this scan
             limit = c.forget_mover if t.confirmed else c.forget
@@ -318,13 +346,13 @@ class MoverShield:
         self.last_override = False
 
     def rollout(self, pose: tuple[float, float, float], vel: tuple[float, float],
-                commands: np.ndarray) -> np.ndarray:
+                commands: np.ndarray, commit: float | None = None) -> np.ndarray:
         """Robot centres [m, n_steps, 2]: each command held for ``commit`` s, then a stop (at the
         acceleration limits) and a wait. Judging the wait too is what keeps the robot from creeping,
         one safe-looking step at a time, into a place where a mover's lane meets it."""
         c = self.cfg
         n = int(round(c.horizon / c.dt))
-        n_commit = int(round(c.commit / c.dt))
+        n_commit = int(round((c.commit if commit is None else commit) / c.dt))
         k = np.arange(1, n + 1)[None, :].astype(np.float64)
         v = _ramp(vel[0], commands[:, 0:1], c.accel_v * c.dt, k, n_commit)
         w = _ramp(vel[1], commands[:, 1:2], c.accel_w * c.dt, k, n_commit)
@@ -368,27 +396,70 @@ class MoverShield:
         d2 = ((p[:, :, None, :] - near[None, None, :, :]) ** 2).sum(-1).min(axis=(1, 2))
         return d2 >= need * need
 
+    def parking_ok(self, paths: np.ndarray, pose: tuple[float, float, float], trail: np.ndarray,
+                   goal: tuple[float, float] | None = None) -> np.ndarray:
+        """Rollouts that do not come to rest within reach of a remembered mover lane (or, when the
+        robot stands in one already, do not rest deeper in it). Resting at the goal is allowed."""
+        if len(trail) == 0:
+            return np.ones(paths.shape[0], bool)
+        c = self.cfg
+
+        def spare(p: np.ndarray) -> np.ndarray:  # [..., 2] -> distance to spare from the lanes
+            d = np.linalg.norm(p[..., None, :] - trail[:, :2], axis=-1) - trail[:, 2]
+            return d.min(axis=-1) - (c.robot_radius + c.margin)
+
+        end = paths[:, -1, :]
+        now = float(spare(np.array(pose[:2])))
+        ok = spare(end) >= min(0.0, now - 0.01)
+        if goal is not None:
+            ok |= np.hypot(end[:, 0] - goal[0], end[:, 1] - goal[1]) <= 0.3
+        return ok
+
     def filter(self, wanted: tuple[float, float], pose: tuple[float, float, float], vel: tuple[float, float],
-               movers: list[Mover], static_pts: np.ndarray) -> tuple[float, float]:
-        """The command to execute: ``wanted`` when its rollout stays clear of the movers, else the
-        lattice command nearest to it that does (or, if none does, the one that meets a mover last)."""
+               movers: list[Mover], static_pts: np.ndarray, trail: np.ndarray | None = None,
+               goal: tuple[float, float] | None = None) -> tuple[float, float]:
+        """The command to execute: ``wanted`` when its rollout stays clear of the movers (and does
+        not stop in a remembered lane), else the lattice command nearest to it that does (or, if
+        none does, the one that meets a mover last).
+
+        Every command is rolled out twice: held for ``commit`` s, and for ``cross_commit`` s (long
+        enough to get across a lane, rather than stop in it, from a standstill at its edge); a
+        command is clear when either rollout is."""
         self.last_override = False
-        if not movers:
+        c = self.cfg
+        trail = np.zeros((0, 3)) if trail is None or not c.lanes else trail
+        if not movers and len(trail) == 0:
             return wanted
         want = np.asarray([wanted], np.float64)
-        if math.isinf(self.time_to_contact(self.rollout(pose, vel, want), movers)[0]):
+        if self._clear(want, pose, vel, movers, trail, goal, c.commit)[0] or (
+                self._two_commits(trail) and self._clear(want, pose, vel, movers, trail, goal, c.cross_commit)[0]):
             return wanted
-        c = self.cfg
         self.last_override = True
         cand = np.concatenate([want, self.lattice])
         paths = self.rollout(pose, vel, cand)
-        ttc = self.time_to_contact(paths, movers)
+        ttc = self.time_to_contact(paths, movers) if movers else np.full(len(cand), math.inf)
         ok = self.static_ok(paths, pose, static_pts)
         cost = ((cand[:, 0] - wanted[0]) / c.v_max) ** 2 + c.w_weight * ((cand[:, 1] - wanted[1]) / c.w_max) ** 2
-        clear = np.isinf(ttc) & ok
+        clear = np.isinf(ttc) & ok & self.parking_ok(paths, pose, trail, goal)
+        if self._two_commits(trail):
+            long = self.rollout(pose, vel, cand, c.cross_commit)
+            clear |= self._clear(cand, pose, vel, movers, trail, goal, c.cross_commit, long) & \
+                self.static_ok(long, pose, static_pts)
         if clear.any():
             i = int(np.argmin(np.where(clear, cost, math.inf)))
         else:  # nothing stays clear: meet the mover as late as possible (static-safe ones first)
             score = np.where(ok, np.where(np.isinf(ttc), 1e3, ttc), -1.0) - 1e-3 * cost
             i = int(np.argmax(score))
         return float(cand[i, 0]), float(cand[i, 1])
+
+    def _two_commits(self, trail: np.ndarray) -> bool:
+        return self.cfg.cross_commit > 0 and (len(trail) > 0 or not self.cfg.lanes)
+
+    def _clear(self, cmds: np.ndarray, pose, vel, movers: list[Mover], trail: np.ndarray,
+               goal, commit: float, paths: np.ndarray | None = None) -> np.ndarray:
+        """Rollouts (held ``commit`` s) that meet no mover and do not rest in a lane."""
+        paths = self.rollout(pose, vel, cmds, commit) if paths is None else paths
+        ok = self.parking_ok(paths, pose, trail, goal)
+        if movers:
+            ok &= np.isinf(self.time_to_contact(paths, movers))
+        return ok

@@ -76,6 +76,9 @@ def main(worlds: list[str]) -> None:
     # for figures beyond the 100 that were tuned on
     _write(make_scenarios("arena_dynamic", n=200, seed=1), "arena_dynamic_seed1",
            "200 reachable goals in arena_dynamic from its start, >= 2 m away (seed 1): a held-out set")
+    _write(make_scenarios("arena_dynamic", n=300, seed=2), "arena_dynamic_seed2",
+           "300 reachable goals in arena_dynamic from its start, >= 2 m away (seed 2): held out from "
+           "the tuning of the shield's two commitments and lane memory")
     for w in ("open8x8", "arena_dynamic"):  # the controller alone, straight to the goal
         _write(make_scenarios(w, n=200, min_distance=1.0, line_of_sight=True), f"{w}_los",
                f"200 goals in {w} with a clear straight line from the start, >= 1 m away (seed 0); "

@@ -129,3 +129,42 @@ def test_pieces_of_wall_cut_off_by_an_object_in_front_are_not_tracked():
     tr, _ = run_tracker([(0.0, 0.0, 0.0)] * 3, lambda t: wall + [(1.5, 0.0, 0.25)])
     assert len(tr.tracks) == 1
     assert np.hypot(*(tr.tracks[0].center - [1.5, 0.0])) < 0.2
+
+
+def test_the_tracker_remembers_the_lane_a_mover_went_along():
+    tr, _ = run_tracker([(0.0, 0.0, 0.0)] * 30, lambda t: [(2.0, -1.0 + 0.3 * t, 0.25)])  # to y = -0.13
+    lane = tr.trail()
+    assert len(lane) >= 5
+    assert np.all(np.abs(lane[:, 0] - 2.0) < 0.15)  # cells along x = 2 ...
+    assert lane[:, 1].min() < -0.6 and lane[:, 1].max() > -0.3  # ... over the stretch it was seen on
+    assert np.all((lane[:, 2] > 0.1) & (lane[:, 2] < 0.35))
+    tr.update(0.0, 0.0, 0.0, 0.0, scan_of((0.0, 0.0, 0.0), []), AMIN, INC)  # a new episode
+    assert len(tr.trail()) == 0
+
+
+LANE = np.array([(1.0, y, 0.25) for y in np.arange(-1.0, 1.01, 0.1)])  # a lane along x = 1
+
+
+def test_parking_is_refused_within_reach_of_a_lane_except_at_the_goal():
+    sh = MoverShield()
+    reach = 0.2 + 0.25 + sh.cfg.margin  # robot + mover + margin
+    ends = np.array([[1.0 - reach - 0.02, 0.0], [1.0 - reach + 0.05, 0.0], [1.0, 0.0]])
+    paths = np.repeat(ends[:, None, :], 3, axis=1)
+    assert sh.parking_ok(paths, (0.0, 0.0, 0.0), LANE).tolist() == [True, False, False]
+    assert sh.parking_ok(paths, (0.0, 0.0, 0.0), LANE, goal=(1.0, 0.1)).tolist() == [True, False, True]
+    # standing in the lane already: resting no deeper in it is allowed, going deeper is not
+    inside = (1.0 - reach + 0.05, 0.0, 0.0)
+    assert sh.parking_ok(paths, inside, LANE).tolist() == [True, True, False]
+
+
+def test_shield_does_not_stop_in_a_remembered_lane_but_crosses_it():
+    sh = MoverShield()
+    pose = (0.2, 0.0, 0.0)  # facing the lane at x = 1, no mover in sight
+    # a slow creep for 2 s would end at the lane's edge, within its reach: refused
+    v, w = sh.filter((0.25, 0.0), pose, (0.25, 0.0), [], np.zeros((0, 2)), LANE)
+    assert sh.last_override and (v, w) != (0.25, 0.0)
+    assert sh.parking_ok(sh.rollout(pose, (0.25, 0.0), np.array([[v, w]]), sh.cfg.cross_commit), pose, LANE)[0] or \
+        sh.parking_ok(sh.rollout(pose, (0.25, 0.0), np.array([[v, w]])), pose, LANE)[0]
+    # full speed carries the robot across within the crossing commit: allowed
+    assert sh.filter((0.5, 0.0), pose, (0.5, 0.0), [], np.zeros((0, 2)), LANE) == (0.5, 0.0)
+    assert not sh.last_override
