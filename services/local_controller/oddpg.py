@@ -19,12 +19,16 @@ it; it does not say how the choice is made. What this module does:
    critic at once), then hands control over to the Q-filter.
 3. Whatever was executed enters the one replay buffer as an ordinary transition, so the critic
    learns the value of both behaviours and the actor learns off-policy from both.
-4. The update is DDPG's (Table 1 hyperparameters) plus, when ``bc_weight > 0``, a behaviour-cloning
-   term ||mu(s) - a_pid(s)||^2 on the replayed states where Q(s, a_pid) > Q(s, mu(s)) (Nair et al.
-   2018). a_pid(s) is recomputed from the stored state itself (the memoryless P law,
-   :func:`pid_from_obs`), so nothing beyond (s, a, r, s', done) needs to be stored or sent.
-   The filter switches the term off wherever the actor is already rated better, so it speeds up
-   learning without capping the policy at the PID's quality.
+4. The update is DDPG's (Table 1 hyperparameters). Optionally (``bc_weight > 0``, off by default)
+   a behaviour-cloning term ||mu(s) - a_pid(s)||^2 is added on the replayed states where
+   Q(s, a_pid) > Q(s, mu(s)) (Nair et al. 2018); a_pid(s) is recomputed from the stored state
+   itself (the memoryless P law, :func:`pid_from_obs`), so nothing beyond (s, a, r, s', done)
+   needs to be stored or sent. It is off by default because it hurt: our PID drives straight at
+   obstacles (61% success alone in open8x8), the critic cannot tell it apart from the actor on
+   many states, and the term kept pulling the actor back toward it. With ``bc_weight = 1`` the
+   best checkpoint reached 80% and training success fell to ~60-70% once the floor was gone; with
+   0, under the same command and seed, it held 94-100% (session 3, the model card). The PID's
+   help is the experience it puts in the replay, not imitation.
 
 Plain DDPG (the paper's ablation) is the same code with p(t) = 0, no Q-filter and no BC term.
 """
@@ -49,7 +53,7 @@ from services.local_controller.pid import PIDConfig, PIDTracker, pid_from_obs
 
 @dataclass(frozen=True)
 class ODDPGConfig:
-    ddpg: DDPGConfig = field(default_factory=lambda: DDPGConfig(bc_weight=1.0))
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)  # bc_weight 0: see 4. above
     pid: PIDConfig = field(default_factory=PIDConfig)
     floor_start: float = 1.0       # P(execute PID regardless of Q) at step 0
     floor_end: float = 0.0         # ... after floor_decay_steps
@@ -75,7 +79,7 @@ class ODDPGConfig:
 
 
 class ODDPG:
-    """The learner-side update rule: DDPG + Q-filtered behaviour cloning toward the PID."""
+    """The learner-side update rule: DDPG (+ optional Q-filtered behaviour cloning toward the PID)."""
 
     algo = "oddpg"
 

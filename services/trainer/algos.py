@@ -33,7 +33,7 @@ class AlgoParts:
 
 
 def _oddpg(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> AlgoParts:
-    ddpg_cfg = DDPGConfig(bc_weight=kw.get("bc_weight", 1.0), seed=seed, batch_size=kw.get("batch_size", 256),
+    ddpg_cfg = DDPGConfig(bc_weight=kw.get("bc_weight", 0.0), seed=seed, batch_size=kw.get("batch_size", 256),
                           hidden=tuple(kw.get("hidden", (256, 256))), twin_critic=kw.get("twin_critic", False),
                           n_step=kw.get("n_step", 1), noise=kw.get("noise", "gaussian"),
                           noise_std=kw.get("noise_std", 0.2))

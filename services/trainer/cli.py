@@ -35,7 +35,7 @@ def register(app: typer.Typer) -> None:
         goals: Annotated[str, typer.Option(help="random or line_of_sight")] = "random",
         floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = 50_000,
         floor_end: Annotated[float, typer.Option(help="oddpg: PID floor after the decay")] = 0.0,
-        bc_weight: Annotated[float, typer.Option(help="oddpg: weight of the Q-filtered BC term")] = 1.0,
+        bc_weight: Annotated[float, typer.Option(help="oddpg: weight of the Q-filtered BC term toward the PID (0 = none)")] = 0.0,
         q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = 0.0,
         twin_critic: Annotated[bool, typer.Option("--twin-critic", help="oddpg/ddpg: clipped double Q (TD3)")] = False,
         time_penalty: Annotated[float, typer.Option(help="per-step penalty added to eq. (3)")] = 0.0,

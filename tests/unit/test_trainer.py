@@ -69,7 +69,9 @@ def test_short_training_run_beats_a_random_policy(tmp_path, env):
 
     cfg = LocalTrainConfig(algo="oddpg", steps=800, warmup=300, batch_size=64, utd=0.25, eval_every=10**9,
                            eval_episodes=4, final_eval=8, log_every=400, max_minutes=5.0)
-    final = train(cfg, tmp_path, progress=False, floor_decay_steps=400, hidden=(64, 64))
+    # 800 steps: the optional BC term toward the PID is what learns something this fast (over
+    # long runs it holds the actor back, so it is off by default)
+    final = train(cfg, tmp_path, progress=False, floor_decay_steps=400, hidden=(64, 64), bc_weight=1.0)
     rng = np.random.default_rng(0)
     rand = EvalResult("random")
     for i in range(8):  # a uniformly random policy on the same 8 targets
