@@ -128,11 +128,13 @@ class MoverTracker:
         self.points = np.zeros((0, 2))       # this scan's world points (within sense_range)
         self.moving_mask = np.zeros(0, bool)  # which of them belong to a moving segment
         self._trail: dict[tuple[int, int], float] = {}  # cell -> largest mover radius seen there
+        self._trail_array: np.ndarray | None = None     # trail() as built last, until a cell changes
 
     def reset(self) -> None:
         self._history.clear()
         self.tracks = []
         self._trail = {}
+        self._trail_array = None
         self.points = np.zeros((0, 2))
         self.moving_mask = np.zeros(0, bool)
 
@@ -157,14 +159,17 @@ class MoverTracker:
         """The lane memory [k, 3]: (x, y, radius) of every cell a confirmed mover was seen in this
         episode. Movers here run along fixed lanes (and people along habitual ones): where one has
         been, one may come again, however long it has been out of sight."""
-        if not self._trail:
-            return np.zeros((0, 3))
-        c = self.cfg.trail_cell
-        return np.array([((i + 0.5) * c, (j + 0.5) * c, r) for (i, j), r in self._trail.items()])
+        if self._trail_array is None:  # asked for on every scan, changed only when a mover enters a cell
+            c = self.cfg.trail_cell
+            self._trail_array = np.array([((i + 0.5) * c, (j + 0.5) * c, r)
+                                          for (i, j), r in self._trail.items()]).reshape(-1, 3)
+        return self._trail_array
 
     def _remember(self, t: _Track) -> None:
         key = (int(math.floor(t.center[0] / self.cfg.trail_cell)), int(math.floor(t.center[1] / self.cfg.trail_cell)))
-        self._trail[key] = max(self._trail.get(key, 0.0), t.radius)
+        if t.radius > self._trail.get(key, 0.0):
+            self._trail[key] = t.radius
+            self._trail_array = None
 
     def movers(self, stamp: float | None = None) -> list[Mover]:
         """Confirmed movers at ``stamp`` (a track not seen since is moved on at its velocity)."""
