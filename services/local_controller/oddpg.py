@@ -97,6 +97,9 @@ class ODDPG:
     def extra(self) -> dict[str, Any]:
         return {**self.ddpg.meta(), "oddpg": self.cfg.to_dict()}
 
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        self.ddpg.load_state_tensors(tensors)
+
     def to_bytes(self) -> bytes:
         return weights_to_bytes(self.ddpg.state_tensors(False), self.algo, self.cfg.ddpg, self.extra())
 

@@ -38,8 +38,8 @@ def _oddpg(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> A
                           n_step=kw.get("n_step", 1), noise=kw.get("noise", "gaussian"),
                           noise_std=kw.get("noise_std", 0.2))
     decay = kw.get("floor_decay_steps") or max(1, int(total_steps * kw.get("floor_decay_frac", 0.3)))
-    cfg = ODDPGConfig(ddpg=ddpg_cfg, floor_decay_steps=decay, floor_end=kw.get("floor_end", 0.0),
-                      q_margin=kw.get("q_margin", 0.0))
+    cfg = ODDPGConfig(ddpg=ddpg_cfg, floor_start=kw.get("floor_start", 1.0), floor_decay_steps=decay,
+                      floor_end=kw.get("floor_end", 0.0), q_margin=kw.get("q_margin", 0.0))
     rule = ODDPG(obs_dim, 2, low, high, cfg)
     actor_side = DDPG(obs_dim, 2, low, high, ddpg_cfg)
     actor_side.load_state_tensors(rule.ddpg.state_tensors())
@@ -75,3 +75,25 @@ def _dqn(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> Alg
 
 
 LOCAL_ALGOS: dict[str, Callable[..., AlgoParts]] = {"oddpg": _oddpg, "ddpg": _ddpg, "dqn": _dqn}
+
+# which saved algorithms a run of each algorithm may start from (same networks)
+INIT_FROM = {"oddpg": ("oddpg", "ddpg"), "ddpg": ("ddpg", "oddpg"), "dqn": ("dqn",)}
+
+
+def init_from(parts: AlgoParts, algo: str, path: Path) -> dict[str, Any]:
+    """Start a run from saved weights (fine-tuning): networks and their targets; returns the file's metadata.
+
+    Raises ValueError (one line) when the file is not of a compatible algorithm or its networks differ
+    in shape (``--hidden`` must match the file's).
+    """
+    from common.rl.io import load_weights
+
+    tensors, meta = load_weights(path)
+    if meta.get("algo") not in INIT_FROM[algo]:
+        raise ValueError(f"{path}: {meta.get('algo')!r} weights cannot start an {algo} run")
+    try:
+        parts.rule.load_state_tensors(tensors)
+    except (RuntimeError, KeyError) as e:
+        first = str(e).strip().splitlines()[0]
+        raise ValueError(f"{path}: networks do not match this run's (--hidden?): {first}") from None
+    return meta

@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
         steps: Annotated[int, typer.Option(help="environment steps")] = 200_000,
         seed: Annotated[int, typer.Option()] = 0,
         out: Annotated[Path, typer.Option(help="run folder (log.jsonl, weights, eval.json)")] = Path("runs/local"),
-        world: Annotated[str, typer.Option()] = "open8x8",
+        world: Annotated[str, typer.Option(help="world, or several separated by commas (one per episode)")] = "open8x8",
         max_minutes: Annotated[float, typer.Option(help="wall-time budget")] = 60.0,
         utd: Annotated[float, typer.Option(help="updates per env step")] = 0.5,
         batch_size: Annotated[int, typer.Option()] = 256,
@@ -34,6 +34,7 @@ def register(app: typer.Typer) -> None:
         final_eval: Annotated[int, typer.Option(help="targets in the final evaluation")] = 200,
         goals: Annotated[str, typer.Option(help="random or line_of_sight")] = "random",
         floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = 50_000,
+        floor_start: Annotated[float, typer.Option(help="oddpg: PID floor at the first step")] = 1.0,
         floor_end: Annotated[float, typer.Option(help="oddpg: PID floor after the decay")] = 0.0,
         bc_weight: Annotated[float, typer.Option(help="oddpg: weight of the Q-filtered BC term toward the PID (0 = none)")] = 0.0,
         q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = 0.0,
@@ -44,6 +45,7 @@ def register(app: typer.Typer) -> None:
         n_step: Annotated[int, typer.Option(help="oddpg/ddpg: n-step returns (1 = plain TD)")] = 1,
         noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = "gaussian",
         noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = 0.2,
+        init: Annotated[Path | None, typer.Option(help="start from these weights (fine-tuning; --hidden must match)")] = None,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
         """Train a local controller in-process (actor + learner) on AgvNavEnv; prints the final evaluation JSON."""
@@ -53,6 +55,10 @@ def register(app: typer.Typer) -> None:
             fail("--steps, --max-minutes, --utd and --batch-size must be positive")
         if time_penalty < 0 or proximity_penalty < 0:
             fail("--time-penalty and --proximity-penalty must be >= 0")
+        if not 0.0 <= floor_start <= 1.0 or not 0.0 <= floor_end <= 1.0:
+            fail("--floor-start and --floor-end must be within [0, 1]")
+        if init is not None:
+            _check_init(init, algo)
         _check_world(world)
         try:
             layers = tuple(int(h) for h in hidden.split(","))
@@ -65,9 +71,9 @@ def register(app: typer.Typer) -> None:
         cfg = LocalTrainConfig(algo=algo, steps=steps, seed=seed, world=world, max_minutes=max_minutes, utd=utd,
                                batch_size=batch_size, eval_every=eval_every, eval_episodes=eval_episodes,
                                final_eval=final_eval, goals=goals, time_penalty=time_penalty,
-                               proximity_penalty=proximity_penalty)
+                               proximity_penalty=proximity_penalty, init=str(init or ""))
         kw = ({"floor_decay_steps": floor_decay_steps, "bc_weight": bc_weight, "q_margin": q_margin,
-               "floor_end": floor_end}
+               "floor_start": floor_start, "floor_end": floor_end}
               if algo == "oddpg" else {})
         kw["hidden"] = layers
         if algo != "dqn":
@@ -78,7 +84,10 @@ def register(app: typer.Typer) -> None:
             if noise not in ("gaussian", "ou") or noise_std < 0:
                 fail("--noise must be gaussian or ou and --noise-std >= 0")
             kw.update(noise=noise, noise_std=noise_std)
-        final = run(cfg, out, progress=not quiet, **kw)
+        try:
+            final = run(cfg, out, progress=not quiet, **kw)
+        except ValueError as e:  # e.g. --init weights whose networks differ from --hidden
+            fail(str(e))
         _table([final], title=f"{algo}: final evaluation ({world})")
         print(json.dumps(final))
 
@@ -185,9 +194,29 @@ def register(app: typer.Typer) -> None:
 
 def _check_world(world: str) -> None:
     from services.sim.world import WORLDS_DIR
+    from services.trainer.envs import split_worlds
 
-    if not (Path(world).is_file() or (WORLDS_DIR / f"{world}.toml").is_file()):
-        fail(f"{world}: no such world (name in services/sim/worlds or a TOML path)")
+    names = split_worlds(world)
+    if not names:
+        fail("--world is empty")
+    for w in names:
+        if not (Path(w).is_file() or (WORLDS_DIR / f"{w}.toml").is_file()):
+            fail(f"{w}: no such world (name in services/sim/worlds or a TOML path)")
+
+
+def _check_init(path: Path, algo: str) -> None:
+    """A clear one-line error before any env starts: the file must be weights of a compatible algorithm."""
+    from common.rl.io import read_metadata
+    from services.trainer.algos import INIT_FROM
+
+    if not path.is_file():
+        fail(f"{path}: no such weights file")
+    try:
+        found = read_metadata(path).get("algo")
+    except Exception as e:
+        fail(f"{path}: not a safetensors weights file ({e})")
+    if found not in INIT_FROM[algo]:
+        fail(f"{path}: {found!r} weights cannot start an {algo} run")
 
 
 def _with_bar(fn, label: str, total: int):

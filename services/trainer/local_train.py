@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from services.trainer.actor import Actor
-from services.trainer.algos import LOCAL_ALGOS
+from services.trainer.algos import LOCAL_ALGOS, init_from
 from services.trainer.envs import make_env, reset_options
 from services.trainer.evaluate import evaluate_named
 from services.trainer.learner import Learner, LearnerConfig
@@ -52,6 +52,7 @@ class LocalTrainConfig:
     goals: str = "random"
     time_penalty: float = 0.0     # per-step penalty added to eq. (3) (0 = the paper's reward)
     proximity_penalty: float = 0.0  # shaping: up to this much per step near obstacles (0 = eq. (3))
+    init: str = ""                # weights file to start from (fine-tuning); "" = fresh networks
 
 
 class JsonlLog:
@@ -81,6 +82,9 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: An
                                   batch_size=cfg.batch_size, **algo_kw)
     learner = Learner(parts.rule, obs_dim, parts.act_dim,
                       LearnerConfig(batch_size=cfg.batch_size, warmup=cfg.warmup, utd=cfg.utd), cfg.seed)
+    if cfg.init:
+        init_from(parts, cfg.algo, Path(cfg.init))
+        parts.policy.load(learner.weights())
     actor = Actor(env, parts.policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
                   reset_options=lambda rng: reset_options(), n_step=algo_kw.get("n_step", 1))
     jl = JsonlLog(out / "log.jsonl")

@@ -106,7 +106,11 @@ def test_figure6_png_from_logs(tmp_path):
 @pytest.mark.parametrize("args", [["train", "local", "--algo", "sac"], ["train", "local", "--steps", "0"],
                                   ["train", "local", "--world", "nowhere"], ["controller", "--algo", "x"],
                                   ["controller", "--weights", "/nonexistent.safetensors"],
-                                  ["train", "eval", "--algo", "bogus"], ["train", "plot", "/nonexistent"]])
+                                  ["train", "eval", "--algo", "bogus"], ["train", "plot", "/nonexistent"],
+                                  ["train", "local", "--world", "open8x8,nowhere"],
+                                  ["train", "local", "--init", "/nonexistent.safetensors"],
+                                  ["train", "local", "--init", "services/local_controller/weights/dqn.safetensors"],
+                                  ["train", "local", "--floor-start", "1.5"]])
 def test_bad_arguments_exit_2_with_one_line(args):
     from services.cli import app
 
@@ -134,3 +138,42 @@ def test_n_step_returns_match_one_step_rewards(env):
         start = end
     assert t3[ends[0] - 1] == one.batches[0].terminated[ends[0] - 1]
     assert len(r3) <= len(r1)  # the open episode's last n-1 transitions are still pending
+
+
+def test_fine_tuning_starts_from_the_saved_networks(tmp_path, env):
+    """--init: the run's learner and actor start with the file's networks; mismatches are one-line errors."""
+    from services.trainer.algos import init_from
+
+    low, high = env.action_space.low, env.action_space.high
+    src = LOCAL_ALGOS["oddpg"](124, low, high, 0, 1000, hidden=(32, 32))
+    obs = np.random.default_rng(3).normal(size=(5, 124)).astype(np.float32)
+    src.save(tmp_path / "w.safetensors", {})
+    dst = LOCAL_ALGOS["oddpg"](124, low, high, 7, 1000, hidden=(32, 32))
+    assert not np.allclose(dst.rule.ddpg.act(obs[0]), src.rule.ddpg.act(obs[0]))
+    init_from(dst, "oddpg", tmp_path / "w.safetensors")
+    for o in obs:
+        np.testing.assert_allclose(dst.rule.ddpg.act(o), src.rule.ddpg.act(o), atol=1e-6)
+    # the targets start equal to the networks (the file holds no targets)
+    t = dst.rule.ddpg.state_tensors()
+    for k in ("0.weight", "0.bias"):
+        np.testing.assert_array_equal(t[f"actor_target.net.{k}"].numpy(), t[f"actor.net.{k}"].numpy())
+    with pytest.raises(ValueError, match="do not match"):
+        init_from(LOCAL_ALGOS["oddpg"](124, low, high, 0, 1000, hidden=(16,)), "oddpg", tmp_path / "w.safetensors")
+    with pytest.raises(ValueError, match="cannot start"):
+        init_from(LOCAL_ALGOS["dqn"](124, low, high, 0, 1000, hidden=(32, 32)), "dqn", tmp_path / "w.safetensors")
+
+
+def test_world_mix_picks_the_world_from_the_seed():
+    mix = make_env("open8x8,arena_dynamic", "line_of_sight")
+    try:
+        names = []
+        for seed in range(4):
+            mix.reset(seed=seed, options=reset_options())
+            assert mix.unwrapped is mix.envs[seed % 2].unwrapped
+            names.append(mix.unwrapped.world.name)
+            obs, *_ = mix.step(np.zeros(2, np.float32))
+            assert obs.shape == mix.observation_space.shape
+        assert names[0] == names[2] and names[1] == names[3] and names[0] != names[1]
+        assert mix.envs[1].unwrapped.core.mover_xy and not mix.envs[0].unwrapped.core.mover_xy
+    finally:
+        mix.close()
