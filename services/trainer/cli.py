@@ -33,6 +33,9 @@ def register(app: typer.Typer) -> None:
         eval_episodes: Annotated[int, typer.Option()] = 50,
         final_eval: Annotated[int, typer.Option(help="targets in the final evaluation")] = 200,
         goals: Annotated[str, typer.Option(help="random or line_of_sight")] = "random",
+        starts: Annotated[str, typer.Option(
+            help="training episodes start at the origin (the paper) or at a random reachable cell; "
+                 "evaluations always start at the origin")] = "origin",
         floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = 50_000,
         floor_start: Annotated[float, typer.Option(help="oddpg: PID floor at the first step")] = 1.0,
         floor_end: Annotated[float, typer.Option(help="oddpg: PID floor after the decay")] = 0.0,
@@ -59,6 +62,8 @@ def register(app: typer.Typer) -> None:
             fail("--floor-start and --floor-end must be within [0, 1]")
         if init is not None:
             _check_init(init, algo)
+        if starts not in ("origin", "random"):
+            fail(f"--starts must be origin or random, got {starts!r}")
         _check_world(world)
         try:
             layers = tuple(int(h) for h in hidden.split(","))
@@ -71,7 +76,8 @@ def register(app: typer.Typer) -> None:
         cfg = LocalTrainConfig(algo=algo, steps=steps, seed=seed, world=world, max_minutes=max_minutes, utd=utd,
                                batch_size=batch_size, eval_every=eval_every, eval_episodes=eval_episodes,
                                final_eval=final_eval, goals=goals, time_penalty=time_penalty,
-                               proximity_penalty=proximity_penalty, init=str(init or ""))
+                               proximity_penalty=proximity_penalty, init=str(init or ""),
+                               starts=starts)
         kw = ({"floor_decay_steps": floor_decay_steps, "bc_weight": bc_weight, "q_margin": q_margin,
                "floor_start": floor_start, "floor_end": floor_end}
               if algo == "oddpg" else {})

@@ -8,9 +8,10 @@ import numpy as np
 
 START = (0.0, 0.0, 0.0)  # the paper: the vehicle is reset to the origin each episode
 GOALS = ("random", "line_of_sight")
+STARTS = ("origin", "random")  # training only: "random" = any reachable cell, random heading
 
 
-def make_env(world: str = "open8x8", goals: str = "random", **kw: Any) -> Any:
+def make_env(world: str = "open8x8", goals: str = "random", random_start: bool = False, **kw: Any) -> Any:
     """AgvNavEnv; ``goals``: "random" (any reachable target) or "line_of_sight" (a clear straight line).
 
     ``world`` may name several worlds separated by commas ("open8x8,arena_dynamic"): a
@@ -18,8 +19,10 @@ def make_env(world: str = "open8x8", goals: str = "random", **kw: Any) -> Any:
     """
     if goals not in GOALS:
         raise ValueError(f"goals must be one of {', '.join(GOALS)}, got {goals!r}")
-    from services.sim.env import AgvNavEnv  # lazy: pybullet
+    from services.sim.env import AgvNavEnv, GoalSamplerConfig  # lazy: pybullet
 
+    if random_start:
+        kw["goal_sampler"] = GoalSamplerConfig(random_start=True)
     names = split_worlds(world)
     envs = [AgvNavEnv(world=w, line_of_sight_goals=goals == "line_of_sight", **kw) for w in names]
     return envs[0] if len(envs) == 1 else WorldMix(envs)
@@ -60,9 +63,10 @@ class WorldMix:
             e.close()
 
 
-def reset_options() -> dict[str, Any]:
-    """Start at the origin (the env samples a reachable target from its seeded generator)."""
-    return {"start": list(START)}
+def reset_options(starts: str = "origin") -> dict[str, Any]:
+    """Start at the origin (the env samples a reachable target from its seeded generator), or, with
+    ``starts="random"``, let the env sample the start too (it needs ``make_env(random_start=True)``)."""
+    return {"start": list(START)} if starts == "origin" else {}
 
 
 def env_dt(env: Any) -> float:

@@ -53,6 +53,7 @@ class LocalTrainConfig:
     time_penalty: float = 0.0     # per-step penalty added to eq. (3) (0 = the paper's reward)
     proximity_penalty: float = 0.0  # shaping: up to this much per step near obstacles (0 = eq. (3))
     init: str = ""                # weights file to start from (fine-tuning); "" = fresh networks
+    starts: str = "origin"        # training episodes start at the origin (the paper) or "random"
 
 
 class JsonlLog:
@@ -74,7 +75,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: An
     from services.sim.env import RewardConfig
 
     reward = RewardConfig(time_penalty=cfg.time_penalty, proximity_penalty=cfg.proximity_penalty)
-    env = make_env(cfg.world, cfg.goals, reward=reward)
+    env = make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward)
     eval_env = make_env(cfg.world, cfg.goals, reward=reward)
     obs_dim = int(env.observation_space.shape[0])
     low, high = env.action_space.low, env.action_space.high
@@ -86,7 +87,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: An
         init_from(parts, cfg.algo, Path(cfg.init))
         parts.policy.load(learner.weights())
     actor = Actor(env, parts.policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
-                  reset_options=lambda rng: reset_options(), n_step=algo_kw.get("n_step", 1))
+                  reset_options=lambda rng: reset_options(cfg.starts), n_step=algo_kw.get("n_step", 1))
     jl = JsonlLog(out / "log.jsonl")
     jl.write("config", algo=cfg.algo, train=asdict(cfg), algo_config=parts.config, extra=algo_kw)
     t0 = time.monotonic()

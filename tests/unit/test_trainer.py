@@ -110,7 +110,8 @@ def test_figure6_png_from_logs(tmp_path):
                                   ["train", "local", "--world", "open8x8,nowhere"],
                                   ["train", "local", "--init", "/nonexistent.safetensors"],
                                   ["train", "local", "--init", "services/local_controller/weights/dqn.safetensors"],
-                                  ["train", "local", "--floor-start", "1.5"]])
+                                  ["train", "local", "--floor-start", "1.5"],
+                                  ["train", "local", "--starts", "anywhere"]])
 def test_bad_arguments_exit_2_with_one_line(args):
     from services.cli import app
 
@@ -177,3 +178,17 @@ def test_world_mix_picks_the_world_from_the_seed():
         assert mix.envs[1].unwrapped.core.mover_xy and not mix.envs[0].unwrapped.core.mover_xy
     finally:
         mix.close()
+
+
+def test_random_starts_for_training_only():
+    env = make_env("open8x8", "line_of_sight", random_start=True)
+    try:
+        starts = set()
+        for seed in range(3):
+            env.reset(seed=seed, options=reset_options("random"))
+            starts.add(tuple(round(v, 3) for v in env.unwrapped.start))
+        assert len(starts) == 3 and (0.0, 0.0, 0.0) not in starts
+        env.reset(seed=0, options=reset_options())  # evaluations: the paper's origin
+        assert env.unwrapped.start == (0.0, 0.0, 0.0)
+    finally:
+        env.close()
