@@ -192,3 +192,27 @@ def test_random_starts_for_training_only():
         assert env.unwrapped.start == (0.0, 0.0, 0.0)
     finally:
         env.close()
+
+
+def test_model_card_says_how_the_weights_were_trained(tmp_path):
+    from services.trainer.ship import ship
+
+    run = tmp_path / "run"
+    run.mkdir()
+    train_cfg = {"algo": "oddpg", "goals": "line_of_sight", "starts": "random", "eval_episodes": 100,
+                 "init": "services/local_controller/weights/oddpg.safetensors"}
+    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in [
+        {"type": "config", "algo": "oddpg", "train": train_cfg, "algo_config": {}},
+        {"type": "eval", "step": 5000, "wall": 60.0, "success_rate": 0.9, "collision_rate": 0.1, "timeout_rate": 0.0},
+    ]) + "\n")
+    (run / "eval.json").write_text(json.dumps({
+        "controller": "oddpg", "episodes": 200, "success_rate": 0.92, "collision_rate": 0.08, "timeout_rate": 0.0,
+        "train_steps": 5000, "train_wall_s": 60.0, "best_step": 5000, "seed": 0, "world": "arena_dynamic",
+        "goals": "line_of_sight"}))
+    (run / "weights.safetensors").write_bytes(b"x")
+    ship(run, "oddpg_test", "agv train local ...", [], dest=tmp_path / "w")
+    card = (tmp_path / "w" / "MODEL_CARD_oddpg_test.md").read_text()
+    assert "a random reachable start, a target with a clear straight line per episode" in card
+    assert "start from `oddpg.safetensors`" in card and "(100 targets each)" in card
+    assert "--algo oddpg --weights services/local_controller/weights/oddpg_test.safetensors" in card
+    assert "| arena_dynamic | line_of_sight | oddpg | 200 | 92.0% | 8.0% | 0.0% |" in card
