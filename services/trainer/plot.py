@@ -40,7 +40,11 @@ def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
     import matplotlib.pyplot as plt
 
     logs = [read_log(r) for r in runs]
-    fig, axes = plt.subplots(2, len(logs), figsize=(4.2 * len(logs), 6.4), squeeze=False, sharey="row")
+    if len({lg["algo"] for lg in logs}) < len(logs):  # two runs of one algorithm: name them by folder
+        for r, lg in zip(runs, logs, strict=True):
+            lg["label"] = f'{lg["algo"]} ({(r if r.is_dir() else r.parent).name})'
+
+    fig, axes = plt.subplots(2, len(logs), figsize=(max(6.4, 4.2 * len(logs)), 6.4), squeeze=False, sharey="row")
     for j, lg in enumerate(logs):
         ret = np.array([e["ret"] for e in lg["episodes"]], float)
         steps = np.array([e["steps"] for e in lg["episodes"]], float)
@@ -53,7 +57,7 @@ def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
             if j == 0:
                 ax.set_ylabel(label)
             if i == 0:
-                ax.set_title(lg["algo"])
+                ax.set_title(lg.get("label") or lg["algo"])
             ax.grid(alpha=0.3)
     fig.suptitle(f"local controller training (moving mean over {window} episodes)")
     fig.tight_layout()
