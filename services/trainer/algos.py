@@ -80,20 +80,29 @@ LOCAL_ALGOS: dict[str, Callable[..., AlgoParts]] = {"oddpg": _oddpg, "ddpg": _dd
 INIT_FROM = {"oddpg": ("oddpg", "ddpg"), "ddpg": ("ddpg", "oddpg"), "dqn": ("dqn",)}
 
 
-def init_from(parts: AlgoParts, algo: str, path: Path) -> dict[str, Any]:
-    """Start a run from saved weights (fine-tuning): networks and their targets; returns the file's metadata.
+def read_init(path: Path, algo: str) -> dict[str, Any]:
+    """The tensors of a weights file that may start an ``algo`` run (read before any env starts).
 
-    Raises ValueError (one line) when the file is not of a compatible algorithm or its networks differ
-    in shape (``--hidden`` must match the file's).
+    Raises ValueError (one line) when the file is missing, unreadable or of an incompatible algorithm.
     """
     from common.rl.io import load_weights
 
     tensors, meta = load_weights(path)
     if meta.get("algo") not in INIT_FROM[algo]:
         raise ValueError(f"{path}: {meta.get('algo')!r} weights cannot start an {algo} run")
+    return tensors
+
+
+def load_init(parts: AlgoParts, tensors: dict[str, Any], path: Path) -> None:
+    """Start the run's networks (and their targets) from ``tensors``; ValueError (one line) when their
+    shapes differ (``--hidden`` must match the file's)."""
     try:
         parts.rule.load_state_tensors(tensors)
     except (RuntimeError, KeyError) as e:
         first = str(e).strip().splitlines()[0]
         raise ValueError(f"{path}: networks do not match this run's (--hidden?): {first}") from None
-    return meta
+
+
+def init_from(parts: AlgoParts, algo: str, path: Path) -> None:
+    """Fine-tuning: ``parts`` start from the weights in ``path`` (see read_init and load_init)."""
+    load_init(parts, read_init(path, algo), path)

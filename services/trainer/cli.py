@@ -60,8 +60,6 @@ def register(app: typer.Typer) -> None:
             fail("--time-penalty and --proximity-penalty must be >= 0")
         if not 0.0 <= floor_start <= 1.0 or not 0.0 <= floor_end <= 1.0:
             fail("--floor-start and --floor-end must be within [0, 1]")
-        if init is not None:
-            _check_init(init, algo)
         if starts not in ("origin", "random"):
             fail(f"--starts must be origin or random, got {starts!r}")
         _check_world(world)
@@ -92,7 +90,7 @@ def register(app: typer.Typer) -> None:
             kw.update(noise=noise, noise_std=noise_std)
         try:
             final = run(cfg, out, progress=not quiet, **kw)
-        except ValueError as e:  # e.g. --init weights whose networks differ from --hidden
+        except ValueError as e:  # --init: a missing file, another algorithm's, or networks unlike --hidden
             fail(str(e))
         _table([final], title=f"{algo}: final evaluation ({world})")
         print(json.dumps(final))
@@ -208,21 +206,6 @@ def _check_world(world: str) -> None:
     for w in names:
         if not (Path(w).is_file() or (WORLDS_DIR / f"{w}.toml").is_file()):
             fail(f"{w}: no such world (name in services/sim/worlds or a TOML path)")
-
-
-def _check_init(path: Path, algo: str) -> None:
-    """A clear one-line error before any env starts: the file must be weights of a compatible algorithm."""
-    from common.rl.io import read_metadata
-    from services.trainer.algos import INIT_FROM
-
-    if not path.is_file():
-        fail(f"{path}: no such weights file")
-    try:
-        found = read_metadata(path).get("algo")
-    except Exception as e:
-        fail(f"{path}: not a safetensors weights file ({e})")
-    if found not in INIT_FROM[algo]:
-        fail(f"{path}: {found!r} weights cannot start an {algo} run")
 
 
 def _with_bar(fn, label: str, total: int):

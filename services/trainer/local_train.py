@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from services.trainer.actor import Actor
-from services.trainer.algos import LOCAL_ALGOS, init_from
+from services.trainer.algos import LOCAL_ALGOS, load_init, read_init
 from services.trainer.envs import make_env, reset_options
 from services.trainer.evaluate import evaluate_named
 from services.trainer.learner import Learner, LearnerConfig
@@ -71,6 +71,7 @@ class JsonlLog:
 
 def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: Any) -> dict[str, Any]:
     torch.set_num_threads(1)
+    init = read_init(Path(cfg.init), cfg.algo) if cfg.init else None  # a bad file fails before anything starts
     out.mkdir(parents=True, exist_ok=True)
     from services.sim.env import RewardConfig
 
@@ -83,8 +84,8 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: An
                                   batch_size=cfg.batch_size, **algo_kw)
     learner = Learner(parts.rule, obs_dim, parts.act_dim,
                       LearnerConfig(batch_size=cfg.batch_size, warmup=cfg.warmup, utd=cfg.utd), cfg.seed)
-    if cfg.init:
-        init_from(parts, cfg.algo, Path(cfg.init))
+    if init is not None:
+        load_init(parts, init, Path(cfg.init))
         parts.policy.load(learner.weights())
     actor = Actor(env, parts.policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
                   reset_options=lambda rng: reset_options(cfg.starts), n_step=algo_kw.get("n_step", 1))
