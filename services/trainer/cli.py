@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -14,6 +14,14 @@ from services.cliutil import fail
 LOCAL_ALGOS = ("oddpg", "ddpg", "dqn")
 CONTROLLERS = ("oddpg", "ddpg", "dqn", "pid", "dwa")
 
+# `agv train local`'s defaults: the recipe of the paper's ablation (README, MODEL_CARD_oddpg_nobc.md), so
+# `agv train local --algo oddpg|ddpg --seed S` is that run. Table 1's values (discount, learning rates, soft
+# update, buffer) stay in the algorithms' configs; these are the choices the paper leaves open.
+RECIPE: dict[str, Any] = {"steps": 1_000_000, "max_minutes": 35.0, "hidden": "128,128", "batch_size": 128,
+                          "n_step": 5, "noise": "ou", "noise_std": 0.25,
+                          "floor_decay_steps": 60_000, "q_margin": -3.0}
+RECIPE_UTD = {"oddpg": 1.0, "ddpg": 1.0, "dqn": 0.5}  # DQN's shipped run (MODEL_CARD_dqn.md) used 0.5
+
 
 def register(app: typer.Typer) -> None:
     train = typer.Typer(no_args_is_help=True, add_completion=False, help="Train the controller or the planner.")
@@ -21,14 +29,15 @@ def register(app: typer.Typer) -> None:
     @train.command("local")
     def local(
         algo: Annotated[str, typer.Option(help="oddpg, ddpg or dqn")] = "oddpg",
-        steps: Annotated[int, typer.Option(help="environment steps")] = 200_000,
+        steps: Annotated[int, typer.Option(help="environment steps")] = RECIPE["steps"],
         seed: Annotated[int, typer.Option()] = 0,
         out: Annotated[Path, typer.Option(help="run folder (log.jsonl, weights, eval.json)")] = Path("runs/local"),
         world: Annotated[str, typer.Option(help="world, or several separated by commas (one per episode)")] = "open8x8",
-        max_minutes: Annotated[float, typer.Option(help="wall-time budget")] = 60.0,
-        utd: Annotated[float, typer.Option(help="updates per env step")] = 0.5,
-        batch_size: Annotated[int, typer.Option()] = 256,
-        hidden: Annotated[str, typer.Option(help="hidden layer sizes, comma separated")] = "256,256",
+        max_minutes: Annotated[float, typer.Option(help="wall-time budget")] = RECIPE["max_minutes"],
+        utd: Annotated[float | None, typer.Option(
+            help="updates per env step (default 1.0; dqn 0.5)", show_default=False)] = None,
+        batch_size: Annotated[int, typer.Option()] = RECIPE["batch_size"],
+        hidden: Annotated[str, typer.Option(help="hidden layer sizes, comma separated")] = RECIPE["hidden"],
         eval_every: Annotated[int, typer.Option()] = 10_000,
         eval_episodes: Annotated[int, typer.Option()] = 50,
         final_eval: Annotated[int, typer.Option(help="targets in the final evaluation")] = 200,
@@ -36,24 +45,28 @@ def register(app: typer.Typer) -> None:
         starts: Annotated[str, typer.Option(
             help="training episodes start at the origin (the paper) or at a random reachable cell; "
                  "evaluations always start at the origin")] = "origin",
-        floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = 50_000,
+        floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = RECIPE["floor_decay_steps"],
         floor_start: Annotated[float, typer.Option(help="oddpg: PID floor at the first step")] = 1.0,
         floor_end: Annotated[float, typer.Option(help="oddpg: PID floor after the decay")] = 0.0,
         bc_weight: Annotated[float, typer.Option(help="oddpg: weight of the Q-filtered BC term toward the PID (0 = none)")] = 0.0,
-        q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = 0.0,
+        q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = RECIPE["q_margin"],
         twin_critic: Annotated[bool, typer.Option("--twin-critic", help="oddpg/ddpg: clipped double Q (TD3)")] = False,
         time_penalty: Annotated[float, typer.Option(help="per-step penalty added to eq. (3)")] = 0.0,
         proximity_penalty: Annotated[float, typer.Option(
             help="training shaping: up to this much per step within 0.5 m of an obstacle (0 = eq. (3))")] = 0.0,
-        n_step: Annotated[int, typer.Option(help="oddpg/ddpg: n-step returns (1 = plain TD)")] = 1,
-        noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = "gaussian",
-        noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = 0.2,
+        n_step: Annotated[int, typer.Option(help="oddpg/ddpg: n-step returns (1 = plain TD)")] = RECIPE["n_step"],
+        noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = RECIPE["noise"],
+        noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = RECIPE["noise_std"],
         init: Annotated[Path | None, typer.Option(help="start from these weights (fine-tuning; --hidden must match)")] = None,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
-        """Train a local controller in-process (actor + learner) on AgvNavEnv; prints the final evaluation JSON."""
+        """Train a local controller in-process (actor + learner) on AgvNavEnv; prints the final evaluation JSON.
+
+        The defaults are the recipe of the paper's ablation (README): `--algo oddpg` and `--algo ddpg` with the same `--seed` are its two runs.
+        """
         if algo not in LOCAL_ALGOS:
             fail(f"--algo must be one of {', '.join(LOCAL_ALGOS)}, got {algo!r}")
+        utd = RECIPE_UTD[algo] if utd is None else utd
         if steps <= 0 or max_minutes <= 0 or utd <= 0 or batch_size <= 0:
             fail("--steps, --max-minutes, --utd and --batch-size must be positive")
         if time_penalty < 0 or proximity_penalty < 0:

@@ -216,3 +216,42 @@ def test_model_card_says_how_the_weights_were_trained(tmp_path):
     assert "start from `oddpg.safetensors`" in card and "(100 targets each)" in card
     assert "--algo oddpg --weights services/local_controller/weights/oddpg_test.safetensors" in card
     assert "| arena_dynamic | line_of_sight | oddpg | 200 | 92.0% | 8.0% | 0.0% |" in card
+
+
+ABLATION_FLAGS = ("--steps 1000000 --max-minutes 35 --hidden 128,128 --batch-size 128 --utd 1.0 "
+                  "--floor-decay-steps 60000 --n-step 5 --noise ou --noise-std 0.25 --bc-weight 0.0 --q-margin -3.0")
+
+
+def _train_call(monkeypatch, args):
+    """What `agv train local ARGS` hands the trainer (config and algorithm options), without training."""
+    import services.trainer.local_train as local_train
+    from services.cli import app
+
+    calls = []
+
+    def fake_train(cfg, out, progress=True, **kw):
+        calls.append((cfg, kw))
+        return {"controller": cfg.algo, "episodes": 0, "success_rate": 0.0, "collision_rate": 0.0,
+                "timeout_rate": 0.0, "mean_steps_reached": 0.0}
+
+    monkeypatch.setattr(local_train, "train", fake_train)
+    res = CliRunner().invoke(app, ["train", "local", *args])
+    assert res.exit_code == 0, res.output
+    return calls[0]
+
+
+@pytest.mark.parametrize("algo", ["oddpg", "ddpg"])
+def test_default_train_local_is_the_ablation_recipe(monkeypatch, algo):
+    # the README's `agv train local --algo oddpg|ddpg --seed S` must be the run its ablation table reports
+    plain = _train_call(monkeypatch, ["--algo", algo, "--seed", "3"])
+    spelled = _train_call(monkeypatch, ["--algo", algo, "--seed", "3", *ABLATION_FLAGS.split()])
+    assert plain == spelled
+    cfg, kw = plain
+    assert (cfg.steps, cfg.max_minutes, cfg.utd, cfg.batch_size) == (1_000_000, 35.0, 1.0, 128)
+    assert (kw["hidden"], kw["n_step"], kw["noise"], kw["noise_std"]) == ((128, 128), 5, "ou", 0.25)
+
+
+def test_dqn_default_keeps_its_shipped_update_ratio(monkeypatch):
+    cfg, kw = _train_call(monkeypatch, ["--algo", "dqn"])
+    assert cfg.utd == 0.5 and "n_step" not in kw
+    assert _train_call(monkeypatch, ["--algo", "dqn", "--utd", "2"])[0].utd == 2.0
