@@ -174,16 +174,21 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option()] = Path("runs/figure6.png"),
         window: Annotated[int, typer.Option()] = 50,
     ) -> None:
-        """The paper's Figure 6: reward and steps per episode per algorithm, from training logs."""
+        """The paper's Figure 6 from training logs: reward, steps and evaluation success per algorithm.
+
+        Several runs of one algorithm are pooled as seeds (mean and min-max band); each finished seed's final evaluation is tabled, and written to OUT with a .json suffix.
+        """
         for r in runs:
             if not (r / "log.jsonl" if r.is_dir() else r).is_file():
                 fail(f"{r}: no log.jsonl")
         from services.trainer.plot import figure6
 
         try:
-            print(str(figure6(runs, out, window)))
+            png = figure6(runs, out, window)
         except (ValueError, KeyError) as e:
             fail(f"cannot read logs: {e}")
+        _seed_table(json.loads(png.with_suffix(".json").read_text()))
+        print(str(png))
 
     @train.command("ship")
     def ship_(
@@ -242,3 +247,26 @@ def _table(rows: list[dict], title: str) -> None:
                   *(f"{r[k]:.1%}" for k in ("success_rate", "collision_rate", "timeout_rate")),
                   f"{r['mean_steps_reached']:.1f}")
     Console(file=sys.stderr).print(t)
+
+
+def _seed_table(summary: dict) -> None:
+    """Each seed's final evaluation per algorithm, then per algorithm the mean, the worst and the best."""
+    from rich.console import Console
+    from rich.table import Table
+
+    per = Table(title="final evaluation per seed")
+    for col in ("algo", "run", "seed", "success", "collision", "timeout", "min to eval >= 90%"):
+        per.add_column(col)
+    over = Table(title="over the seeds")
+    for col in ("algo", "seeds", "mean success", "worst", "best", "seeds >= 90%"):
+        over.add_column(col)
+    for algo, s in summary.items():
+        for r in s["per_seed"]:
+            mins = "-" if r["minutes_to_good"] is None else f"{r['minutes_to_good']:.1f}"
+            per.add_row(algo, r["run"], str(r["seed"]),
+                        *(f"{r[k]:.1%}" for k in ("success", "collision", "timeout")), mins)
+        over.add_row(algo, str(s["seeds"]), *(f"{s[k]:.1%}" for k in ("mean_success", "min_success", "max_success")),
+                     f"{s['seeds_at_good']}/{s['seeds']}")
+    console = Console(file=sys.stderr, width=max(100, Console(file=sys.stderr).width))
+    console.print(per)
+    console.print(over)

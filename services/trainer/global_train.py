@@ -33,6 +33,7 @@ from common.grid import CostMap, GridMap
 from common.messages import EpisodeSummary, ExperienceBatch
 from services.global_planner.env import PlanEnvConfig, PlanningMap, VecPlanEnv
 from services.global_planner.policies import DdpgPolicy, DqnPolicy, SacPolicy, dqn_actions
+from services.trainer.plot import group_by_algo, pooled
 
 ALGOS = ("sac", "ddpg", "dqn")
 
@@ -414,14 +415,6 @@ def read_run(run: Path) -> dict[str, Any]:
             "progress": [r for r in recs if r["type"] == "progress"], "eval": ev}
 
 
-def group_by_algo(data: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    """Runs per algorithm, in the order first seen (several runs of one algorithm are seeds)."""
-    groups: dict[str, list[dict[str, Any]]] = {}
-    for d in data:
-        groups.setdefault(d["algo"], []).append(d)
-    return groups
-
-
 def figure7_summary(groups: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
     """Per algorithm and evaluation row: the success of each seed's run and their mean (Figure 7's
     comparison; one seed of RL is an anecdote, so the order is read from the mean)."""
@@ -445,16 +438,7 @@ def figure7_summary(groups: dict[str, list[dict[str, Any]]]) -> dict[str, dict[s
 
 def _band(ax, runs: list[dict[str, Any]], key: str, label: str) -> None:
     """Mean over the runs (seeds) of one algorithm, with the min-max band when there are several."""
-    series = [[(p["step"], p[key]) for p in d["progress"] if key in p] for d in runs]
-    series = [s for s in series if s]
-    if not series:
-        return
-    n = min(len(s) for s in series)
-    steps = np.array([x for x, _ in series[0][:n]])
-    vals = np.array([[y for _, y in s[:n]] for s in series])
-    line, = ax.plot(steps, vals.mean(axis=0), label=label if len(series) == 1 else f"{label} ({len(series)} seeds)")
-    if len(series) > 1:
-        ax.fill_between(steps, vals.min(axis=0), vals.max(axis=0), color=line.get_color(), alpha=0.2)
+    pooled(ax, [[(p["step"], p[key]) for p in d["progress"] if key in p] for d in runs], label)
 
 
 def plot_runs(runs: list[Path], out: Path) -> list[Path]:

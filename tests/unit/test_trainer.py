@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,3 +256,48 @@ def test_dqn_default_keeps_its_shipped_update_ratio(monkeypatch):
     cfg, kw = _train_call(monkeypatch, ["--algo", "dqn"])
     assert cfg.utd == 0.5 and "n_step" not in kw
     assert _train_call(monkeypatch, ["--algo", "dqn", "--utd", "2"])[0].utd == 2.0
+
+
+def _fake_run(d: Path, algo: str, seed: int, final: float | None, evals=(), n_episodes=60, ep_len=100):
+    d.mkdir(parents=True)
+    lines = [json.dumps({"type": "config", "algo": algo, "train": {"seed": seed}})]
+    lines += [json.dumps({"type": "episode", "episode": i, "step": (i + 1) * ep_len, "ret": float(i),
+                          "steps": ep_len}) for i in range(n_episodes)]
+    lines += [json.dumps({"type": "eval", "step": 1000 * (k + 1), "wall": 60.0 * (k + 1), "success_rate": s})
+              for k, s in enumerate(evals)]
+    (d / "log.jsonl").write_text("\n".join(lines) + "\n")
+    if final is not None:
+        (d / "eval.json").write_text(json.dumps({"seed": seed, "episodes": 200, "success_rate": final,
+                                                 "collision_rate": 1 - final, "timeout_rate": 0.0}))
+
+
+def test_seed_summary_reads_each_finished_seed(tmp_path):
+    from services.trainer.plot import read_log, seed_summary
+
+    _fake_run(tmp_path / "a0", "oddpg", 0, 0.96, evals=(0.5, 0.92, 0.95))
+    _fake_run(tmp_path / "a1", "oddpg", 1, 0.90, evals=(0.3, 0.6, 0.91))
+    _fake_run(tmp_path / "b0", "ddpg", 0, 0.0, evals=(0.0, 0.0))
+    _fake_run(tmp_path / "b1", "ddpg", 1, None, evals=(0.99,))  # still running: no eval.json, left out
+    s = seed_summary([read_log(tmp_path / n) for n in ("a0", "a1", "b0", "b1")])
+    assert s["oddpg"]["seeds"] == 2 and s["oddpg"]["mean_success"] == pytest.approx(0.93)
+    assert s["oddpg"]["min_success"] == 0.90 and s["oddpg"]["seeds_at_good"] == 2
+    assert [r["minutes_to_good"] for r in s["oddpg"]["per_seed"]] == [2.0, 3.0]
+    assert s["ddpg"]["seeds"] == 1 and s["ddpg"]["seeds_at_good"] == 0
+    assert s["ddpg"]["per_seed"][0]["minutes_to_good"] is None
+
+
+def test_figure6_pools_seeds_and_writes_the_summary(tmp_path):
+    from services.cli import app
+
+    _fake_run(tmp_path / "a0", "oddpg", 0, 0.96, evals=(0.5, 0.95))
+    _fake_run(tmp_path / "a1", "oddpg", 1, 0.92, evals=(0.4, 0.9))
+    _fake_run(tmp_path / "b0", "ddpg", 0, 0.0, evals=(0.0,), n_episodes=10, ep_len=500)  # stands still
+    _fake_run(tmp_path / "b1", "ddpg", 1, 0.5, evals=(0.2, 0.5))
+    out = tmp_path / "fig" / "f6.png"
+    res = CliRunner().invoke(app, ["train", "plot", *(str(tmp_path / n) for n in ("a0", "a1", "b0", "b1")),
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["ddpg"]["mean_success"] == 0.25 and summary["ddpg"]["min_success"] == 0.0
+    assert "over the seeds" in res.output
