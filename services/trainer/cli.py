@@ -187,7 +187,7 @@ def register(app: typer.Typer) -> None:
             png = figure6(runs, out, window)
         except (ValueError, KeyError) as e:
             fail(f"cannot read logs: {e}")
-        _seed_table(json.loads(png.with_suffix(".json").read_text()))
+        _seed_table(**json.loads(png.with_suffix(".json").read_text()))
         print(str(png))
 
     @train.command("ship")
@@ -249,7 +249,7 @@ def _table(rows: list[dict], title: str) -> None:
     Console(file=sys.stderr).print(t)
 
 
-def _seed_table(summary: dict) -> None:
+def _seed_table(algorithms: dict, improvement: dict) -> None:
     """Each seed's final evaluation per algorithm, then per algorithm the mean, the worst and the best."""
     from rich.console import Console
     from rich.table import Table
@@ -258,15 +258,18 @@ def _seed_table(summary: dict) -> None:
     for col in ("algo", "run", "seed", "success", "collision", "timeout", "min to eval >= 90%"):
         per.add_column(col)
     over = Table(title="over the seeds")
-    for col in ("algo", "seeds", "mean success", "worst", "best", "seeds >= 90%"):
+    for col in ("algo", "seeds", "mean success", "95% CI (bootstrap)", "worst", "best", "seeds >= 90%"):
         over.add_column(col)
-    for algo, s in summary.items():
+    for algo, s in algorithms.items():
         for r in s["per_seed"]:
             mins = "-" if r["minutes_to_good"] is None else f"{r['minutes_to_good']:.1f}"
             per.add_row(algo, r["run"], str(r["seed"]),
                         *(f"{r[k]:.1%}" for k in ("success", "collision", "timeout")), mins)
-        over.add_row(algo, str(s["seeds"]), *(f"{s[k]:.1%}" for k in ("mean_success", "min_success", "max_success")),
-                     f"{s['seeds_at_good']}/{s['seeds']}")
+        lo, hi = s["mean_ci95"]
+        over.add_row(algo, str(s["seeds"]), f"{s['mean_success']:.1%}", f"{lo:.1%} - {hi:.1%}",
+                     *(f"{s[k]:.1%}" for k in ("min_success", "max_success")), f"{s['seeds_at_good']}/{s['seeds']}")
     console = Console(file=sys.stderr, width=max(100, Console(file=sys.stderr).width))
     console.print(per)
     console.print(over)
+    for pair, p in improvement.items():
+        console.print(f"P({pair}) = {p:.2f}  (a seed of the first ends higher than a seed of the second)")

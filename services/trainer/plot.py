@@ -90,9 +90,31 @@ def seed_summary(logs: list[dict[str, Any]], good: float = 0.9) -> dict[str, dic
             continue
         succ = np.array([r["success"] for r in rows])
         out[algo] = {"per_seed": rows, "seeds": len(rows), "mean_success": round(float(succ.mean()), 4),
-                     "min_success": float(succ.min()), "max_success": float(succ.max()),
-                     "seeds_at_good": int((succ >= good).sum()), "good": good}
+                     "mean_ci95": bootstrap_ci(succ), "min_success": float(succ.min()),
+                     "max_success": float(succ.max()), "seeds_at_good": int((succ >= good).sum()), "good": good}
     return out
+
+
+def bootstrap_ci(x: np.ndarray, n: int = 10_000, seed: int = 0) -> list[float]:
+    """95% percentile-bootstrap interval of the mean over seeds (fixed resampling seed: reproducible)."""
+    x = np.asarray(x, float)
+    means = np.random.default_rng(seed).choice(x, size=(n, len(x))).mean(axis=1)
+    return [round(float(np.percentile(means, 2.5)), 4), round(float(np.percentile(means, 97.5)), 4)]
+
+
+def probability_of_improvement(a: list[float], b: list[float]) -> float:
+    """P(a run of A ends higher than a run of B), over all seed pairs, ties counting half (as rliable)."""
+    x, y = np.asarray(a, float)[:, None], np.asarray(b, float)[None, :]
+    return float(((x > y) + 0.5 * (x == y)).mean())
+
+
+def improvements(summary: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """``"A > B"`` -> :func:`probability_of_improvement` for each pair of algorithms, in the order given
+    (P(B > A) is 1 minus it)."""
+    succ = {a: [r["success"] for r in s["per_seed"]] for a, s in summary.items()}
+    names = list(succ)
+    return {f"{a} > {b}": round(probability_of_improvement(succ[a], succ[b]), 4)
+            for i, a in enumerate(names) for b in names[i + 1:]}
 
 
 def _episode_steps(d: dict[str, Any]) -> np.ndarray:
@@ -167,5 +189,6 @@ def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    out.with_suffix(".json").write_text(json.dumps({"algorithms": summary, "improvement": improvements(summary)},
+                                                   indent=1))
     return out

@@ -298,6 +298,18 @@ def test_figure6_pools_seeds_and_writes_the_summary(tmp_path):
                                    "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    summary = json.loads(out.with_suffix(".json").read_text())
-    assert summary["ddpg"]["mean_success"] == 0.25 and summary["ddpg"]["min_success"] == 0.0
-    assert "over the seeds" in res.output
+    written = json.loads(out.with_suffix(".json").read_text())
+    ddpg = written["algorithms"]["ddpg"]
+    assert ddpg["mean_success"] == 0.25 and ddpg["min_success"] == 0.0
+    assert written["improvement"] == {"oddpg > ddpg": 1.0}
+    assert "over the seeds" in res.output and "P(oddpg > ddpg) = 1.00" in res.output
+
+
+def test_probability_of_improvement_and_bootstrap_by_hand():
+    from services.trainer.plot import bootstrap_ci, probability_of_improvement
+
+    # pairs (1,0) win, (1,2) lose, (2,0) win, (2,2) tie -> (1 + 0 + 1 + 0.5) / 4
+    assert probability_of_improvement([1.0, 2.0], [0.0, 2.0]) == 0.625
+    assert bootstrap_ci(np.array([0.9, 0.9, 0.9])) == [0.9, 0.9]
+    lo, hi = bootstrap_ci(np.array([0.0, 1.0, 1.0, 1.0]))
+    assert 0.0 <= lo < 0.75 < hi <= 1.0 and bootstrap_ci(np.array([0.0, 1.0, 1.0, 1.0])) == [lo, hi]
