@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from common import codec
@@ -313,3 +314,27 @@ def test_probability_of_improvement_and_bootstrap_by_hand():
     assert bootstrap_ci(np.array([0.9, 0.9, 0.9])) == [0.9, 0.9]
     lo, hi = bootstrap_ci(np.array([0.0, 1.0, 1.0, 1.0]))
     assert 0.0 <= lo < 0.75 < hi <= 1.0 and bootstrap_ci(np.array([0.0, 1.0, 1.0, 1.0])) == [lo, hi]
+
+
+@pytest.mark.parametrize("algo", ["oddpg", "ddpg"])
+def test_a_seed_reproduces_the_training_run(tmp_path, algo):
+    # the loop is counted in env steps, not wall time: a seed gives the same episodes and weights
+    # (only --max-minutes can cut two runs at different steps), so a failed seed fails again
+    from common.rl.io import load_weights
+    from services.trainer.local_train import LocalTrainConfig, train
+
+    cfg = LocalTrainConfig(algo=algo, steps=500, seed=7, warmup=100, batch_size=32, utd=0.5,
+                           eval_every=10**9, eval_episodes=2, final_eval=2, log_every=250)
+    kw = {"hidden": (32, 32), "n_step": 5, "noise": "ou", "noise_std": 0.25}
+    if algo == "oddpg":
+        kw.update(floor_decay_steps=300, q_margin=-3.0)
+
+    def run(d):
+        train(cfg, d, progress=False, **kw)
+        eps = [(r["ret"], r["steps"], r["outcome"]) for r in map(json.loads, (d / "log.jsonl").read_text().splitlines())
+               if r["type"] == "episode"]
+        return eps, load_weights(d / "weights.safetensors")[0]
+
+    (eps_a, w_a), (eps_b, w_b) = run(tmp_path / "a"), run(tmp_path / "b")
+    assert len(eps_a) >= 2 and eps_a == eps_b
+    assert w_a.keys() == w_b.keys() and all(torch.equal(w_a[k], w_b[k]) for k in w_a)
