@@ -188,6 +188,8 @@ def _build(cls: type[M], d: dict[str, Any]) -> M:
         try:
             raw = d[name]
         except KeyError:
+            if v < cls.__dataclass_fields__[name].metadata.get("since", 1):
+                continue  # a field added after the payload's version: the dataclass default
             raise DecodeError(f"{cls.TYPE} lacks field {name!r}") from None
         kwargs[name] = check(raw)
     try:

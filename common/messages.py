@@ -7,6 +7,8 @@ Each message is a frozen dataclass with class attributes ``TYPE`` (the envelope'
   ``cols`` fixes the last dimension; ``finite=False`` allows inf/NaN (laser ranges use inf for no return).
 - ``choice(*values)``: a string that must be one of the values.
 - plain ``float`` fields must be finite; ``int`` fields must be integers (never bool); ``bytes`` is binary.
+- ``added(version, default, *choices)``: a field a later version of the message added; a payload of an
+  earlier version, which cannot carry it, reads as ``default`` (so a reader of v2 still accepts v1).
 """
 
 from __future__ import annotations
@@ -27,6 +29,13 @@ def array(dtype: str, ndim: int, cols: int | None = None, finite: bool = True, o
 
 def choice(*values: str) -> Any:
     return field(metadata={"choice": frozenset(values)})
+
+
+def added(version: int, default: Any, *choices: str) -> Any:
+    meta: dict[str, Any] = {"since": version}
+    if choices:
+        meta["choice"] = frozenset(choices)
+    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,13 +84,23 @@ class LaserScan(Message):
     ranges: np.ndarray = array("<f4", 1, finite=False)
 
 
+# who decided a command (Twist v2): the controller's own "actor" (a learned policy), "pid" or "planner"
+# (a classical local planner, DWA); "override": the waypoint follower changed the controller's command
+# (safety stop, braking cap, spin recovery, mover shield); "follower": the follower's own stop (no path,
+# blocked, reached); "": not said (a v1 sender, teleop, a watchdog stop)
+TWIST_SOURCES = ("", "actor", "pid", "planner", "override", "follower")
+
+
 @dataclass(frozen=True, eq=False)
 class Twist(Message):
     TYPE: ClassVar[str] = "Twist"
+    VERSION: ClassVar[int] = 2
+    READS: ClassVar[frozenset[int]] = frozenset({1, 2})
     stamp: float
     v: float
     w: float
     seq: int = -1
+    source: str = added(2, "", *TWIST_SOURCES)
 
 
 @dataclass(frozen=True, eq=False)

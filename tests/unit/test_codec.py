@@ -134,3 +134,18 @@ def test_mutated_valid_payloads_raise_only_decode_error(msg, data):
         assert isinstance(out, type(msg))
     except codec.DecodeError:
         pass
+
+
+def test_a_v2_reader_accepts_v1_twists_and_checks_the_field_v2_added():
+    # a v1 sender (another client, an old recording) has no ``source``: it reads as "" (not said)
+    v1 = {"_type": "Twist", "_v": 1, "stamp": 1.0, "v": 0.2, "w": -0.1, "seq": 7}
+    assert codec.decode(pack(v1), m.Twist) == m.Twist(1.0, 0.2, -0.1, 7, source="")
+    d = raw(m.Twist(1.0, 0.2, -0.1, 7, source="pid"))
+    assert d["_v"] == 2 and d["source"] == "pid"
+    assert codec.decode(pack(d), m.Twist).source == "pid"
+    with pytest.raises(codec.DecodeError, match="lacks field 'source'"):  # v2 must carry it
+        codec.decode(pack({**v1, "_v": 2}), m.Twist)
+    with pytest.raises(codec.DecodeError, match="source"):
+        codec.decode(pack({**d, "source": "someone"}), m.Twist)
+    with pytest.raises(codec.DecodeError, match="lacks field 'seq'"):  # v1 fields stay required
+        codec.decode(pack({k: x for k, x in v1.items() if k != "seq"}), m.Twist)
