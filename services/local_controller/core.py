@@ -8,6 +8,10 @@ detection; the node only adapts messages to it.
     ctrl = make_controller("oddpg")                # shipped weights by default
     ctrl = make_controller("ddpg", weights="w.safetensors")
     v, w = ctrl.act(ControlInput.from_obs(obs))
+    ctrl.last_source                               # "actor", "pid" or "planner": who decided it
+
+Names: ``oddpg`` (actor + critic Q-filter + PID), ``oddpg-actor`` (the same weights, the actor alone),
+``ddpg`` (the actor alone of ddpg.safetensors), ``dqn``, ``pid`` and ``dwa``.
 """
 
 from __future__ import annotations
@@ -61,12 +65,55 @@ class ControlInput:
         return np.stack([r[ok] * np.cos(ang[ok]), r[ok] * np.sin(ang[ok])], axis=1)
 
 
+# who decided the command a controller just returned (``Controller.last_source``): its learned policy,
+# its PID tracker, or a classical planner; results report the PID's share (DESIGN.md section 7)
+SOURCES = ("actor", "pid", "planner")
+
+
 class Controller(Protocol):
     name: str
+    last_source: str   # one of SOURCES, for the latest act(); read after act(), changes nothing
 
     def reset(self) -> None: ...
 
     def act(self, inp: ControlInput) -> tuple[float, float]: ...
+
+
+def command_source(own: tuple[float, float] | None, executed: tuple[float, float], last_source: str) -> str:
+    """Who decided an executed command (a Twist ``source``): ``own`` is the controller's command before
+    the waypoint follower's safety stop, braking cap, spin recovery and shield (None when the follower
+    did not ask the controller); a command the follower changed is the follower's ("override"), not
+    the PID's or the actor's."""
+    if own is None:
+        return "follower"
+    if abs(executed[0] - own[0]) > 1e-9 or abs(executed[1] - own[1]) > 1e-9:
+        return "override"
+    return last_source
+
+
+@dataclass
+class CommandTally:
+    """The executed commands of an episode by source, for ``pid_share`` and ``override_share``."""
+
+    commands: int = 0
+    pid: int = 0
+    override: int = 0
+
+    def add(self, source: str) -> None:
+        self.commands += 1
+        self.pid += source == "pid"
+        self.override += source == "override"
+
+    def share(self, n: int) -> float | None:
+        return n / self.commands if self.commands else None
+
+    @property
+    def pid_share(self) -> float | None:
+        return self.share(self.pid)
+
+    @property
+    def override_share(self) -> float | None:
+        return self.share(self.override)
 
 
 def clip_command(v: float, w: float) -> tuple[float, float]:
@@ -102,8 +149,14 @@ def _oddpg(weights: str | None) -> Controller:
     return ODDPGController.from_file(weights or default_weights("oddpg"))
 
 
+def _oddpg_actor(weights: str | None) -> Controller:
+    # ODDPG's weights without its Q-filter and PID: what the learned part does on its own
+    from services.local_controller.learned import DDPGController
+    return DDPGController.from_file(weights or default_weights("oddpg"), name="oddpg-actor")
+
+
 CONTROLLERS: dict[str, Callable[[str | None], Controller]] = {
-    "oddpg": _oddpg, "ddpg": _ddpg, "pid": _pid, "dwa": _dwa, "dqn": _dqn,
+    "oddpg": _oddpg, "oddpg-actor": _oddpg_actor, "ddpg": _ddpg, "pid": _pid, "dwa": _dwa, "dqn": _dqn,
 }
 
 

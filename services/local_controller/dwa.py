@@ -42,6 +42,7 @@ class DWAConfig:
 
 class DWAController:
     name = "dwa"
+    last_source = "planner"  # a classical local planner: neither a learned policy nor the PID
 
     def __init__(self, cfg: DWAConfig = DWAConfig()) -> None:
         self.cfg = cfg

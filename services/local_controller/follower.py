@@ -32,7 +32,7 @@ import numpy as np
 from common.geometry import scan_points, wrap_angle
 from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
 from common.observation import ObservationBuilder, ObservationConfig
-from services.local_controller.core import ControlInput, Controller
+from services.local_controller.core import ControlInput, Controller, command_source
 from services.local_controller.movers import MoverShield, MoverTracker
 
 
@@ -129,7 +129,7 @@ class WaypointFollower:
         self.builder.push_scan(ranges)
         movers = (self.tracker.update(scan.stamp, odom.x, odom.y, odom.theta, ranges, scan.angle_min,
                                       scan.angle_increment) if c.dynamic_avoidance else [])
-        zero = Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq)
+        zero = Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq, source="follower")
         if self.state != "driving":
             return StepResult(zero, self._status(scan.stamp, odom))
         self._advance(odom)
@@ -145,6 +145,7 @@ class WaypointFollower:
             self._set_state("planning", "blocked")
             return StepResult(zero, self._status(scan.stamp, odom), self._replan(scan, odom))
         v, w = self._command(scan, odom, ranges)
+        own = (v, w)  # the controller's command: what follows may change it (Twist.source says so)
         if c.safety_stop:
             wanted = v
             if self._front_min(scan, ranges) < c.safety_min:
@@ -159,7 +160,8 @@ class WaypointFollower:
             goal = (float(self.points[-1][0]), float(self.points[-1][1]))
             v, w = self.shield.filter((v, w), (odom.x, odom.y, odom.theta), (odom.v, odom.w), movers, static,
                                       trail, goal)
-        return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq), self._status(scan.stamp, odom))
+        src = command_source(own, (v, w), self.controller.last_source)
+        return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source=src), self._status(scan.stamp, odom))
 
     def _front_min(self, scan: LaserScan, ranges: np.ndarray) -> float:
         """Nearest return within +-60 degrees of the heading: something beside the robot (a mover

@@ -18,15 +18,17 @@ DQN_GRID = grid_actions([0.0, 0.25, 0.5], [-1.0, -0.5, 0.0, 0.5, 1.0])
 
 
 class DDPGController:
-    name = "ddpg"
+    """A DDPG actor alone: ``ddpg``, and ``oddpg-actor`` (ODDPG's weights without Q-filter and PID)."""
 
-    def __init__(self, agent: DDPG) -> None:
-        self.agent = agent
+    last_source = "actor"
+
+    def __init__(self, agent: DDPG, name: str = "ddpg") -> None:
+        self.agent, self.name = agent, name
         torch.set_num_threads(1)
 
     @classmethod
-    def from_file(cls, path: str | Path) -> DDPGController:
-        return cls(DDPG.load(path))
+    def from_file(cls, path: str | Path, name: str = "ddpg") -> DDPGController:
+        return cls(DDPG.load(path), name)
 
     def reset(self) -> None:
         pass
@@ -39,6 +41,7 @@ class DDPGController:
 
 class DQNController:
     name = "dqn"
+    last_source = "actor"
 
     def __init__(self, agent: DQN, grid: np.ndarray = DQN_GRID) -> None:
         if agent.n_actions != len(grid):

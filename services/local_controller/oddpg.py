@@ -163,6 +163,11 @@ class ODDPGController:
         a, self.last_used_pid = self.choose(obs, a_pi_n, a_pid)
         return a_pid_n if (self.last_used_pid and a_pid_n is not None) else a
 
+    @property
+    def last_source(self) -> str:
+        """Who decided the latest action: the Q-filter (or the floor) chose the PID's, or the actor's."""
+        return "pid" if self.last_used_pid else "actor"
+
     def act(self, inp: ControlInput) -> tuple[float, float]:
         a = self.act_obs(inp.obs, inp.target, inp.dt)
         return clip_command(float(a[0]), float(a[1]))

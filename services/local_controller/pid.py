@@ -77,6 +77,7 @@ class PIDController:
     """The PID tracker as a stand-alone local controller (no obstacle avoidance of its own)."""
 
     name = "pid"
+    last_source = "pid"
 
     def __init__(self, cfg: PIDConfig = PIDConfig()) -> None:
         self.tracker = PIDTracker(cfg)

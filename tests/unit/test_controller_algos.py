@@ -93,7 +93,7 @@ def test_oddpg_weights_round_trip_into_the_controller(tmp_path):
 
 
 def test_registry_names_and_errors(tmp_path):
-    assert set(CONTROLLERS) == {"oddpg", "ddpg", "pid", "dwa", "dqn"}
+    assert set(CONTROLLERS) == {"oddpg", "oddpg-actor", "ddpg", "pid", "dwa", "dqn"}
     assert make_controller("pid").name == "pid" and make_controller("dwa").name == "dwa"
     with pytest.raises(ValueError, match="unknown controller"):
         make_controller("nope")
