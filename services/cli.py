@@ -7,7 +7,9 @@ import importlib
 
 import typer
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+from services.cliutil import OneLineErrors
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, cls=OneLineErrors,
                   help="AGV Nav: SAC global planner + ODDPG local controller over zenoh, simulated in pybullet.")
 
 _SERVICE_CLIS = (
@@ -31,4 +33,4 @@ for _mod in _SERVICE_CLIS:
     _m.register(app)
 
 if __name__ == "__main__":
-    app()
+    app(prog_name="agv")  # `python -m services.cli` names itself as the console script does

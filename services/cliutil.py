@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
 from typing import Annotated, NoReturn
 
 import typer
+from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer >= 0.20 vendors click
+from typer.core import TyperGroup
 
 from common.keys import DEFAULT_NS, DEFAULT_ROBOT, Keys
 from common.transport import ZenohOptions
@@ -17,6 +20,36 @@ ConfigOpt = Annotated[str | None, typer.Option("--zenoh-config", help="zenoh jso
 NsOpt = Annotated[str, typer.Option("--ns", help="key namespace")]
 RobotOpt = Annotated[str, typer.Option("--robot", help="robot name")]
 LogOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING")]
+
+
+class OneLineErrors(TyperGroup):
+    """The root group: a usage error anywhere in the tree (a bad number, a missing argument, an
+    unknown option or command) prints one line and exits 2, instead of typer's boxed usage text.
+    Errors raised while the root parses its own options, and while it invokes a (sub-)command (where
+    every sub-command parses its arguments), are both caught here, so no command needs its own."""
+
+    def make_context(self, info_name, args, parent=None, **extra):  # type: ignore[override]
+        with _one_line():
+            return super().make_context(info_name, args, parent=parent, **extra)
+
+    def invoke(self, ctx):  # type: ignore[override]
+        with _one_line():
+            return super().invoke(ctx)
+
+
+@contextmanager
+def _one_line():
+    try:
+        yield
+    except NoArgsIsHelpError:
+        raise  # `agv` alone prints its help
+    except ClickException as e:
+        ctx = getattr(e, "ctx", None)
+        where = f"{ctx.command_path}: " if ctx is not None else ""
+        hint = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+        message = " ".join(e.format_message().split())
+        print(f"error: {where}{message}{hint}", file=sys.stderr)
+        sys.exit(e.exit_code)
 
 
 def fail(message: str, code: int = 2) -> NoReturn:

@@ -1,0 +1,34 @@
+"""The rough edges a newcomer hit (issue 14, item 6), as real `agv` processes."""
+
+import subprocess
+import sys
+
+import pytest
+
+AGV = [sys.executable, "-m", "services.cli"]
+
+
+def _agv(*args: str, env=None, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(AGV + list(args), capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.mark.parametrize("args, words", [
+    (("goal", "abc", "1"), "'x'"),                      # a bad number: typer's box before
+    (("goal", "1"), "Missing argument 'y'"),
+    (("no-such-command",), "no-such-command"),
+    (("--no-such-option",), "--no-such-option"),
+    (("topics", "--duration", "soon"), "--duration"),
+    (("train", "local", "--steps", "many"), "--steps"),  # a nested sub-app: the same one line
+])
+def test_bad_arguments_anywhere_give_one_line_and_exit_2(args, words):
+    r = _agv(*args)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("error: agv") and words in lines[0], r.stderr
+    assert "╭" not in r.stderr and "Traceback" not in r.stderr and r.stdout == ""
+
+
+def test_help_is_still_help():
+    r = _agv("goal", "--help")
+    assert r.returncode == 0 and "Usage" in r.stdout and "error" not in r.stderr
