@@ -3,6 +3,16 @@
 ``Node`` opens the zenoh session, declares the liveliness token ``{ns}/alive/{service}/{id}``, turns
 SIGINT/SIGTERM into a clean stop (everything undeclared and the session closed within 2 s, exit 0),
 keeps per-key counters (received, rejected, published) and logs them periodically.
+
+Two defences every service gets here, once:
+
+- ``subscribe(..., check=f)`` runs ``f(msg)`` (a pure check from common/bounds.py) before the handler;
+  a :class:`~common.codec.DecodeError` (``BoundsError`` is one) is counted as a rejected payload on
+  that key and the message is dropped, exactly like one that did not decode.
+- ``guard(step)`` runs one iteration of a main loop: an exception is counted (``loop_errors``),
+  logged at most once a second, and the loop goes on; ``spin`` uses it, and services with their own
+  loop call it. Each guarded step also ``beat()``s: under ``agv up`` the supervisor passes a
+  heartbeat file, and a loop that stops beating (hung, or SIGSTOPped) is killed and restarted.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from common.codec import DecodeError
 from common.keys import Keys
 from common.messages import Message
 from common.transport import (
@@ -32,6 +43,39 @@ from common.transport import (
 )
 
 M = TypeVar("M", bound=Message)
+
+# set by the supervisor (services/stack/supervisor.py) for each child it starts
+HEARTBEAT_FILE_ENV = "AGV_HEARTBEAT_FILE"
+SUPERVISOR_PID_ENV = "AGV_SUPERVISOR_PID"
+HEARTBEAT_PERIOD = 0.5  # s between touches of the heartbeat file (the supervisor waits far longer)
+
+
+class Heartbeat:
+    """Touches the supervisor's heartbeat file at most every ``period`` s; a no-op without one.
+
+    Only the supervisor's own child beats: the environment is inherited by anything it spawns (the
+    trainer's actors), and a grandchild's beat must not keep a hung parent looking alive.
+    """
+
+    def __init__(self, period: float = HEARTBEAT_PERIOD) -> None:
+        path = os.environ.get(HEARTBEAT_FILE_ENV)
+        parent = os.environ.get(SUPERVISOR_PID_ENV)
+        self.path = path if path and parent == str(os.getppid()) else None
+        self.period = period
+        self._last = -float("inf")
+
+    def beat(self) -> None:
+        if self.path is None:
+            return
+        now = time.monotonic()
+        if now - self._last < self.period:
+            return
+        self._last = now
+        try:
+            with open(self.path, "w") as f:  # the supervisor watches for the content to change
+                f.write(f"{os.getpid()} {time.monotonic_ns()}\n")
+        except OSError:
+            pass  # the supervisor's folder is gone (it is shutting down): nothing to tell
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -53,6 +97,9 @@ class Node:
         self.session: zenoh.Session = open_session(opts)
         self._token = self.session.liveliness().declare_token(keys.alive(service, self.node_id))
         self._closed = False
+        self.loop_errors = 0
+        self._last_loop_log = -float("inf")
+        self._heartbeat = Heartbeat()
 
     # --- entities -------------------------------------------------------------------------
     def publisher(self, key: str, msg_type: type[M], qos: QoS = QoS.COMMAND) -> Publisher[M]:
@@ -62,8 +109,22 @@ class Node:
         return self._keep(LatchedPublisher(self.session, key, msg_type, qos, self.stats))
 
     def subscribe(self, key: str, msg_type: type[M] | None, handler: Callable[[M, str], None],
-                  qos: QoS = QoS.COMMAND, fetch_latest: bool = False) -> Subscriber[M]:
+                  qos: QoS = QoS.COMMAND, fetch_latest: bool = False,
+                  check: Callable[[M], None] | None = None) -> Subscriber[M]:
+        """``check(msg)`` raising DecodeError (e.g. BoundsError) rejects the message before ``handler``."""
+        if check is not None:
+            handler = self._checked(handler, check)
         return self._keep(Subscriber(self.session, key, msg_type, handler, qos, self.stats, fetch_latest))
+
+    def _checked(self, handler: Callable[[M, str], None], check: Callable[[M], None]) -> Callable[[M, str], None]:
+        def checked(msg: M, key: str) -> None:
+            try:
+                check(msg)
+            except DecodeError as e:  # counted with the decode errors of the key, dropped
+                self.stats.rejected(key, e)
+                return
+            handler(msg, key)
+        return checked
 
     def queryable(self, key: str, handler: Callable[[bytes | None], list[Message]]) -> Queryable:
         return self._keep(Queryable(self.session, key, handler, self.stats))
@@ -79,13 +140,35 @@ class Node:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop_event.set())
 
+    def beat(self) -> None:
+        """Tell the supervisor this process's main loop still turns (cheap: call it every iteration)."""
+        self._heartbeat.beat()
+
+    def loop_error(self, exc: BaseException) -> None:
+        """Count and log (at most once a second, traceback included) an exception of the main loop."""
+        self.loop_errors += 1
+        now = time.monotonic()
+        if now - self._last_loop_log >= 1.0:
+            self._last_loop_log = now
+            self.log.error("main loop step failed (%d so far); going on: %s: %s", self.loop_errors,
+                           type(exc).__name__, exc, exc_info=exc)
+
+    def guard(self, step: Callable[[], None]) -> bool:
+        """One main-loop iteration: beat, run ``step``; an exception is counted and logged, never raised."""
+        self.beat()
+        try:
+            step()
+            return True
+        except Exception as e:
+            self.loop_error(e)
+            return False
+
     def spin(self, step: Callable[[], None] | None = None, period: float = 0.05) -> None:
-        """Run until stopped, calling ``step`` every ``period`` seconds (if given)."""
+        """Run until stopped, calling ``step`` every ``period`` seconds (if given), guarded."""
         self.install_signal_handlers()
         next_stats = time.monotonic() + self._stats_period
         while not self.stop_event.is_set():
-            if step is not None:
-                step()
+            self.guard(step if step is not None else _nothing)
             self.stop_event.wait(period)
             if time.monotonic() >= next_stats:
                 next_stats += self._stats_period
@@ -95,6 +178,8 @@ class Node:
         for key, c in sorted(self.stats.snapshot().items()):
             self.log.info("%s received=%d rejected=%d published=%d dropped=%d", key, c["received"],
                           c["rejected"], c["published"], c["dropped"])
+        if self.loop_errors:
+            self.log.info("main loop errors=%d", self.loop_errors)
 
     def close(self) -> None:
         if self._closed:
@@ -114,3 +199,7 @@ class Node:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _nothing() -> None:
+    pass

@@ -7,6 +7,14 @@ publishes ``waypoints`` (Path, latched so a late controller can fetch the latest
 Handlers only record what arrived; the planning itself runs in the node's own loop, never on a
 subscriber thread. A replan marks the reported obstacles in the cost map for ``obstacle_ttl``
 seconds of simulation time (the stamps of odom / replan) and plans again from the current pose.
+
+Defence in depth (common/bounds.py): a map with an absurd resolution, size or placement, and a goal,
+odometry or replan whose coordinates lie off the working map (or beyond +-1e4 m before there is
+one), or a replan with more than 10,000 obstacle points, is counted as rejected on its key and
+dropped; it never reaches the core. A new map that puts the robot's last known pose in an obstacle
+or off the map does not replace a working map: it is logged and held until the sim's clock goes
+back (a reset, as when the sim restarts in another world) with the robot's pose free in it; a newer
+map replaces a held one. Exceptions in a loop step are counted and logged, and the loop goes on.
 """
 
 from __future__ import annotations
@@ -16,6 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.bounds import (
+    Area,
+    check_goal,
+    check_grid,
+    check_odometry,
+    check_replan,
+    default_area,
+    pose_blocked,
+)
 from common.grid import GridMap
 from common.keys import Keys
 from common.messages import Goal, NavStatus, OccupancyGrid, Odometry, Path, Replan
@@ -46,13 +63,25 @@ class PlannerNode:
         self._new_map: OccupancyGrid | None = None
         self._new_obstacles: list[tuple[np.ndarray, float]] = []  # core state changes only in step()
         self._time_reset = False
+        self._area: Area = default_area()  # where coordinates may lie: the working map's area
+        self._held: tuple[GridMap, Area] | None = None  # a map that contradicts the robot's pose
+        self.maps_held = 0
         self.plans = 0
         self.path_pub = self.node.latched(keys.waypoints, Path)
         self.status_pub = self.node.publisher(keys.nav_status, NavStatus)
-        self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True)
-        self.node.subscribe(keys.odom, Odometry, self._on_odom, qos=QoS.SENSOR)
-        self.node.subscribe(keys.goal, Goal, self._on_goal)
-        self.node.subscribe(keys.replan, Replan, self._on_replan)
+        self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True, check=check_grid)
+        self.node.subscribe(keys.odom, Odometry, self._on_odom, qos=QoS.SENSOR,
+                            check=lambda m: check_odometry(m, self._odom_area()))
+        self.node.subscribe(keys.goal, Goal, self._on_goal, check=lambda m: check_goal(m, self._area))
+        self.node.subscribe(keys.replan, Replan, self._on_replan, check=lambda m: check_replan(m, self._area))
+
+    def _odom_area(self) -> Area:
+        """The working map's area, grown to cover a held map: the pose that confirms it lies there."""
+        a, held = self._area, self._held
+        if held is None:
+            return a
+        h = held[1]
+        return Area(min(a.xmin, h.xmin), min(a.ymin, h.ymin), max(a.xmax, h.xmax), max(a.ymax, h.ymax))
 
     # --- handlers (subscriber threads): record and wake the loop ---------------------------
     def _on_map(self, msg: OccupancyGrid, key: str) -> None:
@@ -99,11 +128,9 @@ class PlannerNode:
         if time_reset:
             self.core.clear_obstacles()
         if new_map is not None:
-            try:
-                self.core.set_map(GridMap.from_message(new_map))
-                self.log.info("map %dx%d at %.3f m", new_map.width, new_map.height, new_map.resolution)
-            except ValueError as e:
-                self.node.stats.rejected(self.keys.map, e)
+            self._take_map(new_map)
+        if time_reset and self._held is not None:
+            self._adopt_held()
         for pts, stamp in new_obstacles:
             self.core.add_obstacles(pts, stamp)
         with self._lock:
@@ -119,6 +146,41 @@ class PlannerNode:
         self.plans += 1
         self._publish(req.goal, res, now)
 
+    def _take_map(self, msg: OccupancyGrid) -> None:
+        try:
+            area = check_grid(msg)
+            grid = GridMap.from_message(msg)
+        except ValueError as e:  # BoundsError (checked on receipt too) or a shape mismatch
+            self.node.stats.rejected(self.keys.map, e)
+            return
+        pose = self._pose
+        if self.core.grid is not None and pose is not None and pose_blocked(grid.data, grid.resolution, grid.origin,
+                                                                            pose.x, pose.y):
+            # a working map and the robot's own pose agree; this one does not: keep the working one
+            self._held = (grid, area)
+            self.maps_held += 1
+            self.log.warning("map %dx%d at %.3f m puts the robot's pose (%.2f, %.2f) in an obstacle or off the map: "
+                             "held, the working map stays until a sim reset shows the robot free in it",
+                             msg.width, msg.height, msg.resolution, pose.x, pose.y)
+            return
+        self._held = None
+        self._use_map(grid, area)
+
+    def _adopt_held(self) -> None:
+        assert self._held is not None
+        grid, area = self._held
+        pose = self._pose
+        if pose is not None and not pose_blocked(grid.data, grid.resolution, grid.origin, pose.x, pose.y):
+            self._held = None
+            self.log.warning("the sim was reset and the robot's pose (%.2f, %.2f) is free in the held map: using it",
+                             pose.x, pose.y)
+            self._use_map(grid, area)
+
+    def _use_map(self, grid: GridMap, area: Area) -> None:
+        self.core.set_map(grid)
+        self._area = area
+        self.log.info("map %dx%d at %.3f m", grid.width, grid.height, grid.resolution)
+
     def _publish(self, goal: Goal, res: PlanResult, stamp: float) -> None:
         self.path_pub.put(Path(stamp=float(stamp), goal_id=goal.goal_id, planner=res.planner, status=res.status,
                                points=np.asarray(res.points, np.float32).reshape(-1, 2)))
@@ -133,12 +195,15 @@ class PlannerNode:
         self.status_pub.put(NavStatus(stamp=pose.stamp if pose else goal.stamp, goal_id=goal.goal_id, state=state,
                                       waypoint_index=0, n_waypoints=n, distance_to_goal=dist, detail=detail))
 
+    def _wait_and_step(self) -> None:
+        self._wake.wait(0.05)
+        self._wake.clear()
+        self.step()
+
     def spin(self) -> None:
-        self.node.install_signal_handlers()
-        while not self.node.stop_event.is_set():
-            self._wake.wait(0.05)
-            self._wake.clear()
-            self.step()
+        # Node.spin guards each step (an exception is counted, logged, and the loop goes on), beats
+        # the supervisor's heartbeat and logs the counters; the wait for work is inside the step
+        self.node.spin(self._wait_and_step, period=0.0)
 
     def close(self) -> None:
         self.node.close()

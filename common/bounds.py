@@ -1,0 +1,155 @@
+"""Semantic bounds on decoded messages: the second line of defence after the codec.
+
+The codec (common/codec.py) guarantees a message is well formed: right types, finite floats, arrays of
+the declared dtype under a size bound. It cannot know that a Goal at x = 1e18 is absurd: such a value
+is finite, and once it reaches the planner an index computation overflows and the service dies. So a
+node that *acts* on a message runs it through a check here first; a violation raises
+:class:`BoundsError`, which is a :class:`~common.codec.DecodeError`, so every place that already
+counts and drops undecodable payloads (the per-key ``rejected`` counter, logged at most once a
+second) counts and drops these too. An ACL can be misconfigured: these checks hold regardless.
+
+Everything here is pure (no zenoh) and every limit lives in :class:`Bounds`, so the numbers are in
+one place. Coordinates are checked against an :class:`Area`: the map a node has, or, when it has
+none, the square of +-``coord_limit`` metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.codec import DecodeError
+from common.messages import Goal, OccupancyGrid, Odometry, Path, Replan
+
+
+class BoundsError(DecodeError):
+    """A well-formed message whose values are outside what any real run can produce."""
+
+
+@dataclass(frozen=True)
+class Bounds:
+    # No shipped world is larger than a few tens of metres; 1e4 m keeps every cell index and every
+    # squared distance far inside float64 / int64 at the finest resolution allowed below.
+    coord_limit: float = 1e4
+    # map_server grids are 0.01-0.1 m; 5 mm is finer than any lidar, 10 m coarser than any use.
+    min_resolution: float = 0.005
+    max_resolution: float = 10.0
+    max_cells: int = 64 * 1024 * 1024  # 64 Mi int8 cells = 64 MB, before the planner's derived maps
+    # a replan reports laser hits near the robot: 360 beams x 3 scans is ~1k; 10k leaves room and
+    # caps the planner's cost (a 1M-point report cost it 916 MB for 10 s)
+    max_obstacles: int = 10_000
+    # laser hits may lie a little beyond a map without perimeter walls: up to a lidar range off it
+    obstacle_pad: float = 10.0
+    max_path_points: int = 100_000  # a plan on a 64 Mi-cell map is far shorter after its post-pass
+    stamp_limit: float = 1e9  # s of sim time (31 years): a stamp beyond it is forged or corrupt
+
+
+BOUNDS = Bounds()
+
+
+@dataclass(frozen=True)
+class Area:
+    """An axis-aligned rectangle in metres: where coordinates may lie."""
+
+    xmin: float
+    ymin: float
+    xmax: float
+    ymax: float
+
+    def contains(self, x: float, y: float, pad: float = 0.0) -> bool:
+        return (self.xmin - pad <= x <= self.xmax + pad) and (self.ymin - pad <= y <= self.ymax + pad)
+
+    def contains_all(self, pts: np.ndarray, pad: float = 0.0) -> bool:
+        if len(pts) == 0:
+            return True
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        return bool(np.isfinite(p).all()
+                    and p[:, 0].min() >= self.xmin - pad and p[:, 0].max() <= self.xmax + pad
+                    and p[:, 1].min() >= self.ymin - pad and p[:, 1].max() <= self.ymax + pad)
+
+    def __str__(self) -> str:
+        return f"[{self.xmin:.6g}, {self.ymin:.6g}, {self.xmax:.6g}, {self.ymax:.6g}]"
+
+
+def default_area(b: Bounds = BOUNDS) -> Area:
+    """Where coordinates may lie when a node has no map."""
+    return Area(-b.coord_limit, -b.coord_limit, b.coord_limit, b.coord_limit)
+
+
+def _check_stamp(kind: str, stamp: float, b: Bounds) -> None:
+    if not abs(stamp) <= b.stamp_limit:
+        raise BoundsError(f"{kind} stamp {stamp:.6g} is beyond +-{b.stamp_limit:.6g} s")
+
+
+def _check_xy(kind: str, x: float, y: float, area: Area) -> None:
+    if not area.contains(x, y):
+        raise BoundsError(f"{kind} at ({x:.6g}, {y:.6g}) lies outside the map {area}")
+
+
+def check_grid(msg: OccupancyGrid, b: Bounds = BOUNDS) -> Area:
+    """A map a node may use: sane resolution, cell count and placement. Returns the area it covers."""
+    _check_stamp("OccupancyGrid", msg.stamp, b)
+    if not b.min_resolution <= msg.resolution <= b.max_resolution:
+        raise BoundsError(f"OccupancyGrid resolution {msg.resolution:.6g} m is outside "
+                          f"[{b.min_resolution}, {b.max_resolution}] m")
+    if msg.width <= 0 or msg.height <= 0 or msg.width * msg.height > b.max_cells:
+        raise BoundsError(f"OccupancyGrid of {msg.width} x {msg.height} cells: need 1 to {b.max_cells} cells")
+    area = Area(msg.origin_x, msg.origin_y, msg.origin_x + msg.width * msg.resolution,
+                msg.origin_y + msg.height * msg.resolution)
+    lim = b.coord_limit
+    if not (-lim <= area.xmin and area.xmax <= lim and -lim <= area.ymin and area.ymax <= lim):
+        raise BoundsError(f"OccupancyGrid covers {area}, beyond +-{lim:.6g} m")
+    return area
+
+
+def check_goal(msg: Goal, area: Area, b: Bounds = BOUNDS) -> None:
+    _check_stamp("Goal", msg.stamp, b)
+    _check_xy("Goal", msg.x, msg.y, area)
+
+
+def check_odometry(msg: Odometry, area: Area, b: Bounds = BOUNDS) -> None:
+    _check_stamp("Odometry", msg.stamp, b)
+    _check_xy("Odometry", msg.x, msg.y, area)
+
+
+def check_points(kind: str, pts: np.ndarray, area: Area, max_n: int, pad: float = 0.0) -> None:
+    n = len(pts)
+    if n > max_n:
+        raise BoundsError(f"{kind} has {n} points, over the bound {max_n}")
+    if not area.contains_all(pts, pad):
+        raise BoundsError(f"{kind} has points outside the map {area}" + (f" (+{pad:g} m)" if pad else ""))
+
+
+def check_replan(msg: Replan, area: Area, b: Bounds = BOUNDS) -> None:
+    _check_stamp("Replan", msg.stamp, b)
+    _check_xy("Replan", msg.x, msg.y, area)
+    check_points("Replan obstacles", msg.obstacles, area, b.max_obstacles, b.obstacle_pad)
+
+
+def check_path(msg: Path, area: Area, b: Bounds = BOUNDS) -> None:
+    _check_stamp("Path", msg.stamp, b)
+    check_points("Path", msg.points, area, b.max_path_points)
+
+
+def check_xy(kind: str, xy: np.ndarray | list[float], area: Area) -> None:
+    """An [x, y, ...] vector (a reset's start or goal) inside the area."""
+    v = [float(t) for t in xy]
+    if len(v) < 2 or not all(math.isfinite(t) for t in v):
+        raise BoundsError(f"{kind} must be [x, y, ...] of finite numbers, got {v}")
+    _check_xy(kind, v[0], v[1], area)
+
+
+def pose_blocked(data: np.ndarray, resolution: float, origin: tuple[float, float], x: float, y: float) -> bool:
+    """True when (x, y) is off the grid or in an occupied cell (>= 50: occupied in ROS terms).
+
+    A map that puts the robot's own, last reported pose in a wall contradicts what the robot sees:
+    either the robot is somewhere else (a sim reset into another world) or the map is wrong.
+    """
+    col = math.floor((x - origin[0]) / resolution)
+    row = math.floor((y - origin[1]) / resolution)
+    h, w = data.shape
+    if not (0 <= row < h and 0 <= col < w):
+        return True
+    return int(data[row, col]) >= 50
