@@ -9,6 +9,10 @@ A thin adapter around :class:`follower.WaypointFollower`:
   the two arrive on different subscribers);
 - no scan for ``scan_timeout`` (0.5 s) -> a zero command (seq -1), repeated while the silence lasts;
 - waypoints (Path) replace the current path; NavStatus and Replan are published as the core emits them.
+
+Defence in depth (common/bounds.py): odometry, paths and the sim's collision reports whose
+coordinates lie beyond +-1e4 m (the controller has no map), or a path over 100,000 points, are
+counted as rejected on their key and dropped before the follower sees them.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from common.bounds import check_odometry, check_path, check_replan, default_area
 from common.keys import Keys
 from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
 from common.node import Node
@@ -57,12 +62,14 @@ class ControllerNode:
         self.cmd = self.node.publisher(keys.cmd_vel, Twist, QoS.EXPERIENCE if cfg.lockstep else QoS.COMMAND)
         self.status = self.node.publisher(keys.nav_status, NavStatus, QoS.COMMAND)
         self.replan = self.node.publisher(keys.replan, Replan, QoS.COMMAND)
-        self.node.subscribe(keys.odom, Odometry, self._on_odom, QoS.SENSOR)
+        area = default_area()  # no map here: the +-1e4 m square
+        self.node.subscribe(keys.odom, Odometry, self._on_odom, QoS.SENSOR, check=lambda m: check_odometry(m, area))
         self._held: LaserScan | None = None
         self._held_since = time.monotonic()
         # the latest plan is latched: a restarted controller fetches it and resumes the goal
-        self.node.subscribe(keys.waypoints, Path, self._on_path, QoS.COMMAND, fetch_latest=True)
-        self.node.subscribe(keys.replan, Replan, self._on_replan, QoS.COMMAND)
+        self.node.subscribe(keys.waypoints, Path, self._on_path, QoS.COMMAND, fetch_latest=True,
+                            check=lambda m: check_path(m, area))
+        self.node.subscribe(keys.replan, Replan, self._on_replan, QoS.COMMAND, check=lambda m: check_replan(m, area))
         self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR)
 
     # ---- handlers (subscriber worker threads, never zenoh's) ---------------------------------
