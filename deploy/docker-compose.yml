@@ -5,6 +5,7 @@
 #   docker compose -f deploy/docker-compose.yml --profile train up    # + trainer and actors
 # Send a goal from the host:  agv goal 2.5 2.5 --wait --mode client --connect tcp/127.0.0.1:7447
 # This file is the one place where 0.0.0.0 and container addresses appear (see README.md here).
+# Needs Compose v2 (`docker compose`): the top-level `name:` is not known to docker-compose 1.x.
 name: agvnav
 
 x-service: &service
@@ -65,6 +66,7 @@ services:
     volumes:
       - ./zenoh:/etc/agv/zenoh:ro
       - runs:/data
+    # --resume on every start: the first one finds no checkpoint and starts fresh (it logs so)
     command: ["trainer", "--algo", "oddpg", "--out", "/data/trainer-oddpg", "--resume",
               "--zenoh-config", "/etc/agv/zenoh/client.json5"]
 

@@ -8,6 +8,7 @@ One trainer (replay + learner) and any number of actor processes, on one machine
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Annotated
@@ -55,7 +56,8 @@ def register(app: typer.Typer) -> None:
     def trainer(
         algo: AlgoOpt = "oddpg",
         out: Annotated[Path, typer.Option(help="run folder: log.jsonl and the checkpoint")] = Path("runs/trainer"),
-        resume: Annotated[bool, typer.Option("--resume", help="go on from the checkpoint in --out")] = False,
+        resume: Annotated[bool, typer.Option("--resume", help="go on from the checkpoint in --out (none yet: "
+                                                              "start fresh, and say so)")] = False,
         utd: Annotated[float, typer.Option(help="updates per received transition")] = 0.5,
         batch_size: Annotated[int, typer.Option()] = 256,
         warmup: Annotated[int, typer.Option(help="transitions before the first update")] = 1000,
@@ -90,7 +92,7 @@ def register(app: typer.Typer) -> None:
         from services.trainer.service import TrainerConfig, check_out
 
         try:
-            check_out(out, resume)
+            resume_from = check_out(out, resume)
         except ValueError as e:
             fail(str(e))
         from common.node import setup_logging
@@ -103,13 +105,15 @@ def register(app: typer.Typer) -> None:
                             max_updates=max_updates, max_owed=max_owed, log_every=log_every,
                             total_steps=total_steps, torch_threads=torch_threads, algo_kw=kw)
         core = TrainerCore(cfg, *env_spaces(world))
-        if resume:
+        if resume_from:
             try:
                 r = core.resume(out)
             except ValueError as e:
                 fail(str(e))
             print(f"resumed {out}: updates {r['updates']}, policy v{r['version']}, replay {r['replay']}",
                   file=__import__("sys").stderr)
+        elif resume:  # compose passes --resume on every start: the first one has nothing to resume
+            logging.getLogger("agv.trainer").warning("--resume: no checkpoint in %s yet; starting fresh", out)
         out.mkdir(parents=True, exist_ok=True)
         node = TrainerNode(core, opts, keys, out)
         try:

@@ -284,11 +284,21 @@ class TrainerCore:
                 opt.load_state_dict(sd)
 
 
-def check_out(out: Path, resume: bool) -> None:
-    """ValueError for an --out/--resume combination that would lose or misread work."""
+def check_out(out: Path, resume: bool) -> bool:
+    """Whether to resume from ``out``; ValueError for an --out/--resume combination that would lose
+    or misread work.
+
+    ``--resume`` on a folder with no checkpoint at all (missing, empty, or a run stopped before its
+    first checkpoint) starts fresh and returns False, so a service restarted with the same command
+    line (docker compose's ``restart: unless-stopped``) starts once and resumes from then on. Part
+    of a checkpoint is still an error: starting over would overwrite what is left of it.
+    """
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a folder")
     has = (out / STATE_FILE).exists()
+    present = [f for f in CHECKPOINT_FILES if (out / f).is_file()]
+    if resume and not present:
+        return False
     if resume and not has:
         raise ValueError(f"--resume: {out} holds no checkpoint ({STATE_FILE} missing)")
     missing = [f for f in CHECKPOINT_FILES if not (out / f).is_file()]
@@ -296,3 +306,4 @@ def check_out(out: Path, resume: bool) -> None:
         raise ValueError(f"--resume: {out} holds no complete checkpoint ({', '.join(missing)} missing)")
     if not resume and has:
         raise ValueError(f"{out} already holds a checkpoint: pass --resume to go on, or another --out")
+    return resume

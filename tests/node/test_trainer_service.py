@@ -186,9 +186,15 @@ def test_owed_updates_are_capped_and_max_updates_stops():
 
 
 def test_resume_refuses_what_is_not_its_checkpoint(tmp_path):
+    assert check_out(tmp_path / "none", resume=True) is False  # nothing to resume: start fresh
+    assert check_out(tmp_path, resume=True) is False
+    (tmp_path / "log.jsonl").write_text("{}\n")  # a run stopped before its first checkpoint
+    assert check_out(tmp_path, resume=True) is False
+    (tmp_path / "replay.safetensors").write_bytes(b"")  # part of a checkpoint: never overwritten
     with pytest.raises(ValueError, match="holds no checkpoint"):
         check_out(tmp_path, resume=True)
     small_core().checkpoint(tmp_path)
+    assert check_out(tmp_path, resume=True) is True
     with pytest.raises(ValueError, match="already holds a checkpoint"):
         check_out(tmp_path, resume=False)
     with pytest.raises(ValueError, match="checkpoint is oddpg"):
@@ -226,8 +232,6 @@ def test_cli_bad_out_and_resume_exit_2(tmp_path, rendezvous, ns):
     f.write_text("x")
     r = _agv("trainer", "--out", str(f), "--ns", ns, env=env)
     assert r.returncode == 2 and "is a file" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = _agv("trainer", "--resume", "--out", str(tmp_path / "empty"), "--ns", ns, env=env)
-    assert r.returncode == 2 and "no checkpoint" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "trainer.json").write_text("{}")
@@ -244,19 +248,20 @@ def test_cli_trainer_checkpoints_on_sigint_and_resumes(tmp_path, rendezvous, ns)
     args = [sys.executable, "-m", "services.cli", "trainer", "--ns", ns, "--out", str(out), "--hidden", "32",
             "--checkpoint-every", "0"]
 
-    def run_and_interrupt(extra: list[str]) -> str:
+    def run_and_interrupt(extra: list[str], runs: int) -> str:
         p = subprocess.Popen(args + extra, env=child_env(rendezvous), stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
         log = out / "log.jsonl"
-        started = wait_until(lambda: log.exists() and log.read_text().count('"config"') == 1 + len(extra), 30)
+        started = wait_until(lambda: log.exists() and log.read_text().count('"config"') == runs, 30)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
         assert started and p.returncode == 0 and "Traceback" not in err, err
         return err
 
-    run_and_interrupt([])
+    err = run_and_interrupt(["--resume"], 1)  # as compose starts it: --resume, and no checkpoint yet
+    assert "no checkpoint in" in err and "starting fresh" in err and "resumed" not in err
     assert all((out / f).is_file() for f in ("weights.safetensors", "learner.safetensors", "replay.safetensors"))
     assert json.loads((out / "trainer.json").read_text())["version"] == 1  # the initial weights went out
-    err = run_and_interrupt(["--resume"])
-    assert "resumed" in err and "policy v1" in err
+    err = run_and_interrupt(["--resume"], 2)
+    assert "resumed" in err and "policy v1" in err and "starting fresh" not in err
     assert json.loads((out / "trainer.json").read_text())["version"] == 2

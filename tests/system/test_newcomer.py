@@ -32,3 +32,20 @@ def test_bad_arguments_anywhere_give_one_line_and_exit_2(args, words):
 def test_help_is_still_help():
     r = _agv("goal", "--help")
     assert r.returncode == 0 and "Usage" in r.stdout and "error" not in r.stderr
+
+
+def test_compose_file_and_its_readme_agree():
+    """Compose v2 is named where the file needs it, and the trainer's --resume has nothing to loop on
+    (tests/node/test_trainer_service.py starts `agv trainer --resume` on an empty folder)."""
+    import re
+    from pathlib import Path
+
+    deploy = Path(__file__).resolve().parents[2] / "deploy"
+    compose = (deploy / "docker-compose.yml").read_text()
+    readme = (deploy / "README.md").read_text()
+    if re.search(r"^name:", compose, re.M):
+        assert "Compose v2" in readme
+    trainer = compose[compose.index("\n  trainer:"):]
+    trainer = trainer[:trainer.index("\n  actors:")]
+    assert "--resume" in trainer and "unless-stopped" in compose
+    assert "starting fresh" in readme
