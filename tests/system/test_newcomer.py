@@ -49,3 +49,18 @@ def test_compose_file_and_its_readme_agree():
     trainer = trainer[:trainer.index("\n  actors:")]
     assert "--resume" in trainer and "unless-stopped" in compose
     assert "starting fresh" in readme
+
+
+def test_readmes_point_only_at_files_in_the_repository():
+    """A clone has no ../shared/: every relative link or `path/` a README names exists in the repo."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    for readme in (root / "README.md", root / "deploy" / "README.md"):
+        text = readme.read_text()
+        assert "../shared" not in text and "shared/DESIGN" not in text, readme
+        for target in re.findall(r"\]\(([^)#]+)\)", text):
+            if "://" in target:
+                continue
+            assert (readme.parent / target).resolve().exists(), f"{readme.name} links {target}"
