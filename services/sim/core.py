@@ -58,6 +58,10 @@ class RobotConfig:
     accel_v: float = 1.0  # m/s^2: 0 -> v_max in 0.5 s
     accel_w: float = 2.0  # rad/s^2
     control_period: float = 0.1  # s, one env step
+    # a watchdog stop brakes harder than the drive's acceleration limit (which would take 0.5 s from
+    # v_max to rest): from full speed the robot is at rest 0.2 s after the stop is ordered
+    brake_v: float = 2.5  # m/s^2
+    brake_w: float = 5.0  # rad/s^2
 
 
 @dataclass(frozen=True)
@@ -99,6 +103,7 @@ class RobotState:
     cmd_w: float = 0.0
     collided: bool = False
     collided_with: str = ""  # "static", "mover[i]" or a robot name
+    braking: bool = False  # a watchdog stop: decelerate at brake_v / brake_w until a new command
     goal: tuple[float, float] | None = None
     body: int = -1
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
@@ -151,11 +156,13 @@ def _extent(shape: Shape) -> float:
 
 
 def step_kinematics(cfg: RobotConfig, x: float, y: float, th: float, v: float, w: float,
-                    cmd_v: float, cmd_w: float, dt: float) -> tuple[float, float, float, float, float]:
-    """Limits, then acceleration limits, then the exact unicycle arc over dt."""
+                    cmd_v: float, cmd_w: float, dt: float,
+                    brake: bool = False) -> tuple[float, float, float, float, float]:
+    """Limits, then acceleration limits (the braking ones for a watchdog stop), then the exact
+    unicycle arc over dt."""
     tv = min(max(cmd_v, cfg.v_min), cfg.v_max) if math.isfinite(cmd_v) else 0.0
     tw = min(max(cmd_w, -cfg.w_max), cfg.w_max) if math.isfinite(cmd_w) else 0.0
-    dv, dw = cfg.accel_v * dt, cfg.accel_w * dt
+    dv, dw = (cfg.brake_v * dt, cfg.brake_w * dt) if brake else (cfg.accel_v * dt, cfg.accel_w * dt)
     v = v + min(max(tv - v, -dv), dv)
     w = w + min(max(tw - w, -dw), dw)
     if abs(w) < 1e-9:
@@ -265,6 +272,7 @@ class SimCore:
                 pose = self._check_start(start)
             st.x, st.y, st.theta = pose
             st.v = st.w = st.cmd_v = st.cmd_w = 0.0
+            st.braking = False
             st.collided, st.collided_with = False, ""
             st.rng = np.random.default_rng([self.seed, i])
             if name == target:
@@ -303,6 +311,13 @@ class SimCore:
         """Set the (v, w) a robot tracks from the next advance on (clipped to its limits there)."""
         st = self.robots[robot]
         st.cmd_v, st.cmd_w = float(v), float(w)
+        st.braking = False
+
+    def brake(self, robot: str) -> None:
+        """A watchdog stop: target (0, 0), reached at the braking deceleration, until the next command."""
+        st = self.robots[robot]
+        st.cmd_v = st.cmd_w = 0.0
+        st.braking = True
 
     def advance(self, dt: float | None = None) -> None:
         """Move the world by dt seconds (default: the control period): movers, then robots."""
@@ -320,7 +335,7 @@ class SimCore:
                 continue
             before[st.name] = st.x, st.y, st.theta
             st.x, st.y, st.theta, st.v, st.w = step_kinematics(cfg, st.x, st.y, st.theta, st.v, st.w,
-                                                               st.cmd_v, st.cmd_w, dt)
+                                                               st.cmd_v, st.cmd_w, dt, st.braking)
             self._place_robot(st)
         hits = {st.name: self._contact(st) for st in self.robots.values() if not st.collided}
         for name, hit in hits.items():  # checked after everyone moved, so robot-robot contact is symmetric
@@ -454,11 +469,16 @@ class SimCore:
 
 @dataclass(frozen=True)
 class ClockConfig:
-    """Rates in sim time (DESIGN.md section 4): odometry 20 Hz, scans 10 Hz, a 0.5 s watchdog."""
+    """Rates in sim time (DESIGN.md section 4): odometry 20 Hz, scans 10 Hz, and a watchdog that has
+    the robot at rest within 0.5 s of sim time after its last command."""
 
     odom_rate: float = 20.0
     scan_rate: float = 10.0
-    watchdog: float = 0.5  # s of sim time without a valid command -> the robot is told to stop
+    # s of sim time without a valid command -> a braking stop (RobotConfig.brake_v: 0.2 s from full
+    # speed). 0.25 s tolerates two lost or late commands at the controller's 10 Hz, and a command is
+    # applied at most one 0.05 s tick after it arrived: 0.05 + 0.25 + 0.2 = 0.5 s from the last
+    # command to rest. (It was 0.5 s with the drive's own deceleration: 0.9 s and 0.26 m.)
+    watchdog: float = 0.25
 
     @property
     def tick(self) -> float:
@@ -480,7 +500,7 @@ class SimRunner:
 
     ``tick()`` advances one odometry period and returns the messages due (odometry every tick, a
     scan every ``ticks_per_scan``); ``command()`` records a valid cmd_vel at the current sim time;
-    the watchdog zeroes a robot's command when none came for ``watchdog`` seconds of sim time.
+    the watchdog brakes a robot to rest when no command came for ``watchdog`` seconds of sim time.
     ``lockstep(commands)`` applies one command per robot and ticks up to the next scan: the node's
     lockstep mode and an in-process run call the same code, so they produce the same messages.
     """
@@ -514,8 +534,11 @@ class SimRunner:
         t = self.core.t
         for r, t_cmd in self.last_cmd_t.items():
             st = self.core.robots[r]
-            if t - t_cmd >= self.clock.watchdog - 1e-9 and (st.cmd_v != 0.0 or st.cmd_w != 0.0):
-                self.core.command(r, 0.0, 0.0)
+            # moving, or told to: brake (also after a last command of 0, which the drive's own
+            # deceleration would take 0.5 s to reach from full speed)
+            moving = st.cmd_v != 0.0 or st.cmd_w != 0.0 or st.v != 0.0 or st.w != 0.0
+            if t - t_cmd >= self.clock.watchdog - 1e-9 and moving and not st.braking:
+                self.core.brake(r)
                 self.watchdog_stops[r] += 1
         self.core.advance(self.clock.tick)
         self._tick += 1

@@ -12,6 +12,11 @@ Clocks: ``realtime`` ticks every odometry period of sim time, scaled to the wall
 then steps one control period. In lockstep odom and laser_scan are published reliably (BLOCK), and
 a scan still unanswered after 0.25 s is re-published with the same seq, so a lost Twist costs a
 quarter second, not the run (a lockstep controller should answer a repeated scan again).
+
+Defence in depth: a reset whose start or goal lies outside the world's bounds is counted as rejected
+on the reset key and answered with an error (common/bounds.py); cmd_vel is clipped to the robot's
+limits by the core. Each loop iteration is guarded (common/node.py): an exception is counted and
+logged and the loop goes on, and each iteration beats the supervisor's heartbeat.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import codec
+from common.bounds import Area, check_xy
 from common.keys import Keys
 from common.messages import LaserScan, OccupancyGrid, Odometry, Replan, ResetRequest, Twist
 from common.node import Node
@@ -108,6 +114,11 @@ class SimNode:
     def _on_reset_for(self, robot: str):
         def on_reset(payload: bytes | None) -> list:
             req = codec.decode(payload, ResetRequest) if payload else ResetRequest()
+            area = Area(*self.core.world.bounds)  # BoundsError: counted as rejected on this key
+            if req.start.size:
+                check_xy("reset start", req.start, area)
+            if req.goal.size:
+                check_xy("reset goal", req.goal, area)
             done, result = threading.Event(), []
             with self.pending.cond:
                 self.pending.resets.append((req, robot, done, result))
@@ -209,10 +220,7 @@ class SimNode:
         period = self.runner.clock.tick / self.cfg.rtf
         next_t = time.monotonic()
         while not self._finished():
-            self._do_resets()
-            self._apply_commands()
-            self._publish(self.runner.tick())
-            self._log_stats()
+            self.node.guard(self._realtime_step)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -1.0:  # fell far behind (machine busy): do not try to catch up in a burst
@@ -220,35 +228,51 @@ class SimNode:
             elif delay > 0:
                 self.node.stop_event.wait(delay)
 
+    def _realtime_step(self) -> None:
+        self._do_resets()
+        self._apply_commands()
+        self._publish(self.runner.tick())
+        self._log_stats()
+
     def _run_lockstep(self) -> None:
         robots = list(self.keys)
         got: dict[str, Twist] = {}
         last_announce = time.monotonic()
         while not self._finished():
-            if self._do_resets():
-                got.clear()
-            with self.pending.cond:
-                for r in robots:
-                    for tw in self._take_commands(r):
-                        if tw.seq == self.runner.seq[r]:
-                            got[r] = tw
-                        else:  # an answer to an older scan (or a realtime controller): not this step's
-                            self.stale_cmds += 1
-                if len(got) < len(robots) and not self.pending.resets:
-                    self.pending.cond.wait(0.05)
-                    ready = False
-                else:
-                    ready = len(got) == len(robots)
-            if ready:
-                self._publish(self.runner.lockstep({r: (tw.v, tw.w) for r, tw in got.items()}))
-                got.clear()
-                last_announce = time.monotonic()
-            self._log_stats()
-            if not ready and time.monotonic() - last_announce > self.cfg.announce_period:
-                last_announce = time.monotonic()
-                for r in robots:
-                    if r not in got:
-                        self._scan[r].put(self.runner.last_scan[r])
+            self.node.beat()
+            try:
+                last_announce = self._lockstep_step(robots, got, last_announce)
+            except Exception as e:  # counted and logged; pause so a lasting fault does not spin
+                self.node.loop_error(e)
+                self.node.stop_event.wait(0.05)
+
+    def _lockstep_step(self, robots: list[str], got: dict[str, Twist], last_announce: float) -> float:
+        """One iteration of the lockstep loop; returns the new time of the last (re-)announce."""
+        if self._do_resets():
+            got.clear()
+        with self.pending.cond:
+            for r in robots:
+                for tw in self._take_commands(r):
+                    if tw.seq == self.runner.seq[r]:
+                        got[r] = tw
+                    else:  # an answer to an older scan (or a realtime controller): not this step's
+                        self.stale_cmds += 1
+            if len(got) < len(robots) and not self.pending.resets:
+                self.pending.cond.wait(0.05)
+                ready = False
+            else:
+                ready = len(got) == len(robots)
+        if ready:
+            self._publish(self.runner.lockstep({r: (tw.v, tw.w) for r, tw in got.items()}))
+            got.clear()
+            last_announce = time.monotonic()
+        self._log_stats()
+        if not ready and time.monotonic() - last_announce > self.cfg.announce_period:
+            last_announce = time.monotonic()
+            for r in robots:
+                if r not in got:
+                    self._scan[r].put(self.runner.last_scan[r])
+        return last_announce
 
     def close(self) -> None:
         for sub in self._cmd_subs:

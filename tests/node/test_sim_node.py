@@ -91,11 +91,11 @@ def test_cmd_vel_drives_and_watchdog_stops(client, keys, ns):
         pub.put(Twist(stamp=0.0, v=0.5, w=0.0))
         assert wait_for(cond, lambda: odoms[-1].v > 0.0)
         t_start = next(m.stamp for m in odoms if m.v > 0)
-        # no further command: 0.5 s of sim time later the robot is told to stop and brakes to 0
+        # no further command: 0.25 s of sim time later the robot is told to stop and brakes to 0
         assert wait_for(cond, lambda: odoms[-1].v == 0.0 and odoms[-1].x > 0.0, timeout=10.0)
         moving = [m for m in odoms if m.v > 0]
-        assert moving[-1].stamp - t_start == pytest.approx(0.5 + 0.45, abs=0.11)  # 0.5 s drive + braking
-        assert max(m.v for m in odoms) == pytest.approx(0.5, abs=0.06)
+        assert moving[-1].stamp - t_start == pytest.approx(0.25, abs=0.11)  # 0.25 s drive + braking (0.1 s)
+        assert max(m.v for m in odoms) == pytest.approx(0.25, abs=0.06)
         assert sim.node.runner.watchdog_stops["r0"] == 1
         assert sim.node.node.stats.get(keys.cmd_vel).rejected == 1
         sub.close()
@@ -134,7 +134,7 @@ def test_several_robots_each_in_their_own_key_space(client, ns):
         s0, o0, c0 = collect(client, k0.odom, Odometry)
         s1, o1, c1 = collect(client, k1.odom, Odometry)
         Publisher(client, k1.cmd_vel, Twist).put(Twist(stamp=0.0, v=0.5, w=0.0))
-        assert wait_for(c1, lambda: o1 and o1[-1].x > -4.9)
+        assert wait_for(c1, lambda: o1 and o1[-1].x > -4.99)  # one command: 0.25 s of driving
         assert wait_for(c0, lambda: len(o0) > 3)
         assert all(m.x == -5.0 and m.y == 0.0 for m in o0) and o1[-1].y == -1.5
         reply = request(client, k1.sim_reset, ResetRequest())

@@ -27,18 +27,18 @@ def test_rates_odom_20hz_scan_10hz(runner):
     assert odom[-1] == 0.5  # integer-nanosecond clock: no drift in the stamps
 
 
-def test_watchdog_stops_the_robot_after_half_a_second_of_sim_time(runner):
+def test_watchdog_stops_the_robot_after_a_quarter_second_of_sim_time(runner):
     runner.reset(seed=0)
     runner.command("r0", 0.5, 0.0)
     st = runner.core.state()
-    for k in range(1, 11):  # 0.5 s: the command is still valid in every one of these ticks
+    for k in range(1, 6):  # 0.25 s: the command is still valid in every one of these ticks
         runner.tick()
         assert st.cmd_v == 0.5, k
-    runner.tick()  # now 0.5 s without a command: the target becomes 0 and the robot brakes
-    assert st.cmd_v == 0.0 and runner.watchdog_stops["r0"] == 1
+    runner.tick()  # now 0.25 s without a command: the target becomes 0 and the robot brakes
+    assert st.cmd_v == 0.0 and st.braking and runner.watchdog_stops["r0"] == 1
     for _ in range(20):
         runner.tick()
-    assert st.v == 0.0 and st.x > 0.1
+    assert st.v == 0.0 and st.x > 0.02
     # a fresh command restarts it, and renewing it in time keeps it going
     for _ in range(30):
         runner.command("r0", 0.3, 0.0)
