@@ -18,14 +18,13 @@ from services.cliutil import (
     make_keys,
     zenoh_options,
 )
-
-ALGOS = ("oddpg", "ddpg", "pid", "dwa", "dqn")
+from services.local_controller.core import CONTROLLERS
 
 
 def register(app: typer.Typer) -> None:
     @app.command("controller")
     def controller(
-        algo: Annotated[str, typer.Option(help="oddpg, ddpg, pid, dwa or dqn")] = "oddpg",
+        algo: Annotated[str, typer.Option(help=" | ".join(CONTROLLERS))] = "oddpg",
         weights: Annotated[str | None, typer.Option(help="safetensors file (default: the shipped weights)")] = None,
         safety_min: Annotated[float, typer.Option(help="hard minimum beam (m) under which v is forced to 0")] = 0.25,
         no_safety_stop: Annotated[bool, typer.Option("--no-safety-stop", help="disable the run-time safety stop")] = False,
@@ -39,8 +38,8 @@ def register(app: typer.Typer) -> None:
         zenoh_config: ConfigOpt = None, log_level: LogOpt = "INFO",
     ) -> None:
         """Run the local controller: laser_scan + odom + waypoints -> cmd_vel, nav_status, replan."""
-        if algo not in ALGOS:
-            fail(f"--algo must be one of {', '.join(ALGOS)}, got {algo!r}")
+        if algo not in CONTROLLERS:
+            fail(f"--algo must be one of {', '.join(CONTROLLERS)}, got {algo!r}")
         if min(safety_min, d_wp, d_goal, no_progress_s, scan_timeout) <= 0:
             fail("--safety-min, --d-wp, --d-goal, --no-progress-s and --scan-timeout must be positive")
         opts = zenoh_options(connect, listen, mode, zenoh_config)

@@ -24,9 +24,27 @@ from services.cliutil import (
     make_keys,
     zenoh_options,
 )
+from services.local_controller.core import CONTROLLERS
 
-PLANNER_CHOICES = ("sac", "astar", "ddpg", "dqn")
-CONTROLLER_CHOICES = ("oddpg", "ddpg", "pid", "dwa", "dqn")
+CONTROLLER_CHOICES = tuple(CONTROLLERS)  # the controller registry's names
+CONTROLLER_HELP = " | ".join(CONTROLLER_CHOICES)
+PLANNER_HELP = "a planner of the global planner's registry (sac, astar, ...; a wrong name lists them)"
+
+
+def planner_choices() -> tuple[str, ...]:
+    """The planner registry's names; imported when a command runs, since the planner core pulls in
+    scipy, which `agv` need not load for every command (a spawned controller, `agv topics`)."""
+    from services.global_planner.core import PLANNERS
+
+    return tuple(PLANNERS)
+
+
+def _check_algos(planner: str, controller: str, direct: bool = False) -> None:
+    planners = planner_choices() + (("direct",) if direct else ())
+    if planner not in planners:
+        fail(f"--planner must be one of {', '.join(planners)}, not {planner!r}")
+    if controller not in CONTROLLER_CHOICES:
+        fail(f"--controller must be one of {', '.join(CONTROLLER_CHOICES)}, not {controller!r}")
 
 
 def _zenoh_args(connect: list[str] | None, listen: list[str] | None, mode: str, zenoh_config: str | None) -> list[str]:
@@ -63,8 +81,8 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, 
 
 def up(
     world: Annotated[str, typer.Option(help="world name or TOML path")] = "arena_dynamic",
-    planner: Annotated[str, typer.Option(help="sac | astar | ddpg | dqn")] = "sac",
-    controller: Annotated[str, typer.Option(help="oddpg | ddpg | pid | dwa | dqn")] = "oddpg",
+    planner: Annotated[str, typer.Option(help=PLANNER_HELP)] = "sac",
+    controller: Annotated[str, typer.Option(help=CONTROLLER_HELP)] = "oddpg",
     seed: Annotated[int, typer.Option(help="sim seed")] = 0,
     clock: Annotated[str, typer.Option(help="realtime | lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option(help="real-time factor (realtime clock)")] = 1.0,
@@ -76,10 +94,7 @@ def up(
     from common.transport import rendezvous_endpoint
     from services.stack.supervisor import Supervisor
 
-    if planner not in PLANNER_CHOICES:
-        fail(f"--planner must be one of {', '.join(PLANNER_CHOICES)}, not {planner!r}")
-    if controller not in CONTROLLER_CHOICES:
-        fail(f"--controller must be one of {', '.join(CONTROLLER_CHOICES)}, not {controller!r}")
+    _check_algos(planner, controller)
     _check_world(world)
     make_keys(ns, robot)
     zenoh_options(connect, listen, mode, zenoh_config)
@@ -211,8 +226,8 @@ def _summary_table(title: str, summary: dict):
 
 def eval_cmd(
     scenarios: Annotated[str, typer.Argument(help="scenario JSON (or a shipped set name, e.g. arena)")],
-    planner: Annotated[str, typer.Option(help="sac | astar | ddpg | dqn | direct")] = "sac",
-    controller: Annotated[str, typer.Option(help="oddpg | ddpg | pid | dwa | dqn")] = "oddpg",
+    planner: Annotated[str, typer.Option(help=PLANNER_HELP + ", or direct (one waypoint at the goal)")] = "sac",
+    controller: Annotated[str, typer.Option(help=CONTROLLER_HELP)] = "oddpg",
     distributed: Annotated[bool, typer.Option("--distributed", help="run real processes in lockstep")] = False,
     out: Annotated[str | None, typer.Option(help="result JSON (default runs/eval-<time>.json)")] = None,
     limit: Annotated[int, typer.Option(help="only the first N episodes (0 = all)")] = 0,
@@ -228,10 +243,7 @@ def eval_cmd(
     from services.stack.scenarios import resolve_scenarios
 
     setup_logging("WARNING")
-    if planner not in (*PLANNER_CHOICES, "direct"):
-        fail(f"--planner must be one of {', '.join(PLANNER_CHOICES)}, direct; not {planner!r}")
-    if controller not in CONTROLLER_CHOICES:
-        fail(f"--controller must be one of {', '.join(CONTROLLER_CHOICES)}, not {controller!r}")
+    _check_algos(planner, controller, direct=True)
     try:
         scen = load_scenarios(resolve_scenarios(scenarios))
     except ScenarioError as e:
@@ -294,8 +306,8 @@ DEMO_GOALS = [  # each needs the global planner: the straight line to it is bloc
 
 def demo(
     world: Annotated[str, typer.Option(help="world")] = "arena_dynamic",
-    planner: Annotated[str, typer.Option(help="sac | astar | ddpg | dqn")] = "sac",
-    controller: Annotated[str, typer.Option(help="oddpg | ddpg | pid | dwa | dqn")] = "oddpg",
+    planner: Annotated[str, typer.Option(help=PLANNER_HELP)] = "sac",
+    controller: Annotated[str, typer.Option(help=CONTROLLER_HELP)] = "oddpg",
     time_limit: Annotated[float, typer.Option(help="sim seconds per goal (waiting for movers takes time)")] = 90.0,
     out: Annotated[str | None, typer.Option(help="output folder (default runs/<timestamp>)")] = None,
     seed: Annotated[int, typer.Option(help="sim seed")] = 0,
@@ -313,6 +325,7 @@ def demo(
     from services.stack.plot import plot_trajectories
 
     setup_logging("WARNING")
+    _check_algos(planner, controller)
     _check_world(world)
     folder = Path(out) if out else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     folder.mkdir(parents=True, exist_ok=True)

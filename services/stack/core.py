@@ -13,6 +13,9 @@ and a distributed run give the same outcomes for the same seeds:
    next scan is answered;
 5. the episode ends when the follower reports "reached", the sim reports a collision, the planner
    finds no path, or the time limit (sim time) passes.
+
+Every executed Twist says who decided it (``source``); the episode's tally of them gives its
+``pid_share`` and ``override_share``. The distributed runner counts the same Twists off the bus.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import numpy as np
 
 from common.grid import CostMap, GridMap
 from common.messages import LaserScan, OccupancyGrid, Odometry, Path
+from services.local_controller.core import CommandTally
 from services.stack.metrics import Episode, EpisodeResult
 
 DIRECT = "direct"
@@ -122,6 +126,7 @@ class NavStack:
         self.planner.set_map(self.grid_msg)
         self.shortest = ShortestPaths(self.grid_msg)
         self.follower = WaypointFollower(make_controller(controller, controller_weights))
+        self.tally = CommandTally()  # the current episode's executed commands by source
 
     def close(self) -> None:
         self.core.close()
@@ -146,6 +151,7 @@ class NavStack:
     def run_episode(self, ep: Episode, time_limit: float, trace: Trace | None = None,
                     on_step: Callable[[Odometry], None] | None = None) -> EpisodeResult:
         goal_id = uuid.UUID(int=ep.seed & ((1 << 128) - 1)).hex[:8]
+        self.tally = CommandTally()
         odom, scan = self._latest(self.sim.reset(seed=ep.seed, start=ep.start, goal=ep.goal))
         assert odom is not None and scan is not None
         self.planner.clear_obstacles()  # as the planner node does when sim time goes back
@@ -181,6 +187,7 @@ class NavStack:
                 if trace is not None:
                     trace.plans.append(np.asarray(new_path.points))
             prev = odom
+            self.tally.add(res.twist.source)  # executed from here on (a reached / failed step is not)
             odom2, scan2 = self._latest(self.sim.lockstep({self.robot: (res.twist.v, res.twist.w)}))
             odom, scan = odom2 or odom, scan2 or scan
             driven += math.hypot(odom.x - prev.x, odom.y - prev.y)
@@ -211,9 +218,10 @@ class NavStack:
         laser = float(r.min()) - radius if r.size else math.inf
         return min(laser, clearance(self.core.world, odom.x, odom.y) - radius)
 
-    @staticmethod
-    def _result(outcome, odom, driven, shortest, replans, min_clear, plan_times, ep) -> EpisodeResult:
+    def _result(self, outcome, odom, driven, shortest, replans, min_clear, plan_times, ep) -> EpisodeResult:
+        t = self.tally
         return EpisodeResult(outcome=outcome, time=float(odom.stamp), path_length=driven, shortest_length=shortest,
                              replans=replans, min_clearance=min_clear,
                              plan_ms=float(np.mean(plan_times)) if plan_times else 0.0,
-                             seed=ep.seed, start=tuple(ep.start), goal=tuple(ep.goal))  # type: ignore[arg-type]
+                             seed=ep.seed, start=tuple(ep.start), goal=tuple(ep.goal),  # type: ignore[arg-type]
+                             commands=t.commands, pid_share=t.pid_share, override_share=t.override_share)

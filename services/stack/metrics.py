@@ -2,6 +2,12 @@
 
 SPL follows Anderson et al. 2018: SPL = mean_i S_i * l_i / max(p_i, l_i), with l_i the shortest
 collision-free path length on the inflated grid and p_i the length actually driven.
+
+Who acted: ``pid_share`` is the fraction of executed commands that came from the controller's PID
+(ODDPG's Q-filter choosing it, or the ``pid`` controller), ``override_share`` the fraction the
+waypoint follower changed (safety stop, braking cap, spin recovery, mover shield; those are not the
+PID's even where the PID proposed them). Over a set both are pooled over all executed commands, so a
+long episode weighs by its length, not as one episode.
 """
 
 from __future__ import annotations
@@ -97,6 +103,9 @@ class EpisodeResult:
     seed: int = 0
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)
     goal: tuple[float, float] = (0.0, 0.0)
+    commands: int = 0                      # commands executed in the episode
+    pid_share: float | None = None         # of those, the fraction from the PID (None: no command)
+    override_share: float | None = None    # ... and the fraction the follower changed
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -117,6 +126,13 @@ def _mean(xs: list[float]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
+def pooled_share(results: list[EpisodeResult], attr: str) -> float | None:
+    """A per-episode share pooled over all executed commands (weighted by each episode's commands)."""
+    known = [(getattr(r, attr), r.commands) for r in results if getattr(r, attr) is not None and r.commands > 0]
+    total = sum(c for _, c in known)
+    return sum(s * c for s, c in known) / total if total else None
+
+
 def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
     n = len(results)
     if n == 0:
@@ -134,4 +150,6 @@ def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
         "mean_path_length": _mean([r.path_length for r in reached]),
         "mean_replans": sum(r.replans for r in results) / n,
         "mean_plan_ms": _mean([r.plan_ms for r in results]),
+        "pid_share": pooled_share(results, "pid_share"),
+        "override_share": pooled_share(results, "override_share"),
     }

@@ -6,6 +6,10 @@ reset the sim (query ``sim/reset``) -> send the Goal -> the planner plans from t
 the controller, which held the first scan, drives; the episode ends on NavStatus "reached" /
 "failed", on the sim's collision report (Replan reason "collision"), or when the odometry passes
 the time limit (sim time).
+
+Who acted (``pid_share``, ``override_share``): the driver also hears cmd_vel, and tallies the Twists
+that answered the episode's scans (one per scan seq, stamps from the start up to the end) by their
+``source``, the Twists the sim executed; the in-process runner tallies the same commands.
 """
 
 from __future__ import annotations
@@ -21,8 +25,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.keys import Keys
-from common.messages import Goal, LaserScan, NavStatus, OccupancyGrid, Odometry, Path, Replan, ResetRequest
+from common.messages import (
+    Goal,
+    LaserScan,
+    NavStatus,
+    OccupancyGrid,
+    Odometry,
+    Path,
+    Replan,
+    ResetRequest,
+    Twist,
+)
 from common.transport import Publisher, QoS, Subscriber, ZenohOptions, open_session, request
+from services.local_controller.core import CommandTally
 from services.stack.core import DIRECT, ShortestPaths, Trace
 from services.stack.metrics import Episode, EpisodeResult
 from services.stack.supervisor import ServiceSpec, Supervisor, agv_argv
@@ -47,6 +62,7 @@ class _Inbox:
     statuses: list[NavStatus] = field(default_factory=list)
     replans: list[Replan] = field(default_factory=list)
     paths: list[Path] = field(default_factory=list)
+    twists: list[Twist] = field(default_factory=list)
     recording: bool = False
     last_odom: Odometry | None = None
 
@@ -60,7 +76,7 @@ class _Inbox:
 
     def start(self) -> None:
         with self.cond:
-            self.odoms, self.scans, self.statuses, self.replans, self.paths = [], [], [], [], []
+            self.odoms, self.scans, self.statuses, self.replans, self.paths, self.twists = [], [], [], [], [], []
             self.recording = True
 
     def stop(self) -> None:
@@ -94,6 +110,9 @@ class DistributedStack:
             Subscriber(self.session, self.keys.nav_status, NavStatus, lambda m, _k: self.inbox.add("statuses", m)),
             Subscriber(self.session, self.keys.replan, Replan, lambda m, _k: self.inbox.add("replans", m)),
             Subscriber(self.session, self.keys.waypoints, Path, lambda m, _k: self.inbox.add("paths", m)),
+            # reliable, as the controller sends it in lockstep: a lost Twist would go missing from the tally
+            Subscriber(self.session, self.keys.cmd_vel, Twist, lambda m, _k: self.inbox.add("twists", m),
+                       QoS.EXPERIENCE),
         ]
         self.goal_pub = Publisher(self.session, self.keys.goal, Goal)
         self.direct = planner == DIRECT
@@ -215,11 +234,14 @@ class DistributedStack:
 
     def _catch_up(self, t_end: float, timeout: float = 5.0) -> None:
         """The outcome (from the controller) can overtake the sim's last odometry and scans (other
-        publishers, other subscriber threads): wait until both streams reached ``t_end``."""
+        publishers, other subscriber threads): wait until both streams reached ``t_end``, and the
+        controller's Twists the last command before it."""
         ib = self.inbox
 
         def caught_up() -> bool:
-            return all(lst and lst[-1].stamp >= t_end - 1e-9 for lst in (ib.odoms, ib.scans))
+            last_cmd = t_end - CONTROL_PERIOD - 1e-9
+            return (all(lst and lst[-1].stamp >= t_end - 1e-9 for lst in (ib.odoms, ib.scans))
+                    and (t_end <= self._t0 + 1e-9 or any(tw.stamp >= last_cmd for tw in ib.twists)))
 
         with ib.cond:
             ib.cond.wait_for(caught_up, timeout)
@@ -275,7 +297,22 @@ class DistributedStack:
             trace.poses += [(o.x, o.y) for o in odoms]
             trace.plans += [np.asarray(p.points) for p in ib.paths if p.goal_id == goal_id]
         plan_ms = 0.0  # the planner's own timing is in its log; Path carries no plan time
+        tally = executed_tally(ib.twists, t0, t_end)
         return EpisodeResult(outcome=outcome, time=float(t_end - t0), path_length=driven,
                              shortest_length=self.shortest(ep.start, ep.goal), replans=replans,
                              min_clearance=min_clear, plan_ms=plan_ms, seed=ep.seed, start=tuple(ep.start),
-                             goal=tuple(ep.goal))  # type: ignore[arg-type]
+                             goal=tuple(ep.goal),  # type: ignore[arg-type]
+                             commands=tally.commands, pid_share=tally.pid_share,
+                             override_share=tally.override_share)
+
+
+def executed_tally(twists: list[Twist], t0: float, t_end: float) -> CommandTally:
+    """The commands the sim executed between ``t0`` and ``t_end``, by source: the Twists answering
+    scans stamped in [t0, t_end) (the one answering the last scan is not executed in the episode),
+    the latest per scan seq (a re-announced scan gets its answer again); watchdog stops (seq -1)
+    answer no scan, and the lockstep sim does not step on them."""
+    by_seq = {tw.seq: tw for tw in twists if tw.seq >= 0 and t0 - 1e-9 <= tw.stamp < t_end - 1e-9}
+    tally = CommandTally()
+    for tw in by_seq.values():
+        tally.add(tw.source)
+    return tally

@@ -10,9 +10,9 @@ from typing import Annotated, Any
 import typer
 
 from services.cliutil import fail
+from services.local_controller.core import CONTROLLERS
 
 LOCAL_ALGOS = ("oddpg", "ddpg", "dqn")
-CONTROLLERS = ("oddpg", "ddpg", "dqn", "pid", "dwa")
 
 # `agv train local`'s defaults: the recipe of the paper's ablation (README, MODEL_CARD_oddpg_nobc.md), so
 # `agv train local --algo oddpg|ddpg --seed S` is that run. Table 1's values (discount, learning rates, soft
@@ -126,7 +126,8 @@ def register(app: typer.Typer) -> None:
 
     @train.command("eval")
     def eval_(
-        algo: Annotated[list[str], typer.Option("--algo", help="controllers to evaluate (repeatable)")],
+        algo: Annotated[list[str], typer.Option("--algo", help="controllers to evaluate (repeatable): "
+                                                 + ", ".join(CONTROLLERS))],
         weights: Annotated[list[str] | None, typer.Option("--weights", help="weights per --algo, in order ('-' = shipped)")] = None,
         world: Annotated[str, typer.Option()] = "open8x8",
         episodes: Annotated[int, typer.Option()] = 200,
@@ -240,12 +241,14 @@ def _table(rows: list[dict], title: str) -> None:
     from rich.table import Table
 
     t = Table(title=title)
-    for col in ("controller", "episodes", "success_rate", "collision_rate", "timeout_rate", "mean_steps_reached"):
+    for col in ("controller", "episodes", "success_rate", "collision_rate", "timeout_rate", "mean_steps_reached",
+                "pid_share"):
         t.add_column(col)
     for r in rows:
+        pid = r.get("pid_share")  # the fraction of commands the PID decided ("-": not said)
         t.add_row(str(r.get("controller", r.get("algo"))), str(r["episodes"]),
                   *(f"{r[k]:.1%}" for k in ("success_rate", "collision_rate", "timeout_rate")),
-                  f"{r['mean_steps_reached']:.1f}")
+                  f"{r['mean_steps_reached']:.1f}", "-" if pid is None else f"{pid:.1%}")
     Console(file=sys.stderr).print(t)
 
 
