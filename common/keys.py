@@ -95,6 +95,14 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.ns}/alive/**"
 
+    def robot_alive(self, service: str, node_id: str) -> str:
+        """The second token of a node that serves this robot (``agv topics`` shows who serves whom)."""
+        return f"{self.ns}/{self.robot}/alive/{check_chunk(service, 'service')}/{check_chunk(node_id, 'node id')}"
+
+    @property
+    def robot_alive_all(self) -> str:
+        return f"{self.ns}/*/alive/*/*"
+
     @property
     def everything(self) -> str:
         return f"{self.ns}/**"
@@ -128,6 +136,14 @@ def message_for_key(key: str) -> type[m.Message] | None:
         return _ROBOT_LEAVES[parts[2]]
     if len(parts) >= 3 and parts[1] in _NS_BRANCHES:
         return _NS_BRANCHES[parts[1]]
+    return None
+
+
+def parse_robot_alive(key: str) -> tuple[str, str, str] | None:
+    """(robot, service, id) from a token ``{ns}/{robot}/alive/{service}/{id}``."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[2] == "alive":
+        return parts[1], parts[3], parts[4]
     return None
 
 

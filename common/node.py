@@ -44,6 +44,10 @@ from common.transport import (
 
 M = TypeVar("M", bound=Message)
 
+# services that serve one robot (or several: ``Node.serve_robot``) also declare the token
+# ``{ns}/{robot}/alive/{service}/{id}``, so `agv topics` and `agv goal` can tell which robot a node serves
+ROBOT_SERVICES = frozenset({"sim", "global_planner", "local_controller"})
+
 # set by the supervisor (services/stack/supervisor.py) for each child it starts
 HEARTBEAT_FILE_ENV = "AGV_HEARTBEAT_FILE"
 SUPERVISOR_PID_ENV = "AGV_SUPERVISOR_PID"
@@ -96,10 +100,19 @@ class Node:
         self._entities: list[Any] = []
         self.session: zenoh.Session = open_session(opts)
         self._token = self.session.liveliness().declare_token(keys.alive(service, self.node_id))
+        self._robot_tokens: dict[str, Any] = {}
+        if service in ROBOT_SERVICES:
+            self.serve_robot(keys.robot)
         self._closed = False
         self.loop_errors = 0
         self._last_loop_log = -float("inf")
         self._heartbeat = Heartbeat()
+
+    def serve_robot(self, robot: str) -> None:
+        """Declare ``{ns}/{robot}/alive/{service}/{id}`` too: this node serves that robot."""
+        if robot not in self._robot_tokens:
+            key = self.keys.for_robot(robot).robot_alive(self.service, self.node_id)
+            self._robot_tokens[robot] = self.session.liveliness().declare_token(key)
 
     # --- entities -------------------------------------------------------------------------
     def publisher(self, key: str, msg_type: type[M], qos: QoS = QoS.COMMAND) -> Publisher[M]:
@@ -188,10 +201,11 @@ class Node:
         self.stop_event.set()
         for e in reversed(self._entities):
             e.close()
-        try:
-            self._token.undeclare()
-        except Exception:
-            pass
+        for token in (*self._robot_tokens.values(), self._token):
+            try:
+                token.undeclare()
+            except Exception:
+                pass
         self.session.close()
 
     def __enter__(self) -> Node:

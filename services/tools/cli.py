@@ -15,7 +15,7 @@ from rich.table import Table
 
 from common import codec
 from common import messages as m
-from common.keys import DEFAULT_NS, message_for_key, parse_alive
+from common.keys import DEFAULT_NS, message_for_key, parse_alive, parse_robot_alive
 from common.node import setup_logging
 from common.transport import QoS, Subscriber, open_session
 from services.cliutil import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, NsOpt, fail, make_keys, zenoh_options
@@ -32,16 +32,53 @@ def _open(connect, listen, mode, zenoh_config):
         fail(f"cannot open zenoh session: {e}")
 
 
+# What each service of the contract publishes and reads on its robot's keys (README, "Wire format").
+# Keys sent only on events (goal, waypoints, nav_status, replan) are quiet for long stretches, and
+# the map is sent once and then answers queries: `agv topics` lists them for every live node anyway.
+SERVICE_KEYS: dict[str, dict[str, tuple[str, ...]]] = {
+    "sim": {"pub": ("odom", "laser_scan", "replan", "map"), "sub": ("cmd_vel",)},
+    "global_planner": {"pub": ("waypoints", "nav_status"), "sub": ("goal", "map", "odom", "replan")},
+    "local_controller": {"pub": ("cmd_vel", "nav_status", "replan"), "sub": ("waypoints", "odom", "laser_scan")},
+}
+LATCHED = ("map", "*/waypoints", "policy/*")  # answer queries with their latest value (ROS: transient local)
+
+
+def _key_of(keys, robot: str, leaf: str) -> str:
+    return keys.map if leaf == "map" else f"{keys.ns}/{robot}/{leaf}"
+
+
+def _liveliness(session, key: str) -> list[str]:
+    try:
+        return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=1.0) if r.ok is not None]
+    except Exception:  # the session is closing
+        return []
+
+
+def live_nodes(session, keys) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(service, id, robots served) of every node alive in the namespace."""
+    served: dict[tuple[str, str], set[str]] = defaultdict(set)
+    for k in _liveliness(session, keys.robot_alive_all):
+        parsed = parse_robot_alive(k)
+        if parsed:
+            served[(parsed[1], parsed[2])].add(parsed[0])
+    nodes = [p for p in map(parse_alive, _liveliness(session, keys.alive_all)) if p]
+    return [(svc, nid, tuple(sorted(served.get((svc, nid), ())))) for svc, nid in sorted(set(nodes))]
+
+
 def topics(
     duration: Annotated[float, typer.Option(help="seconds to listen")] = 2.0,
     ns: NsOpt = DEFAULT_NS,
     connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
 ) -> None:
-    """List live nodes (liveliness) and the keys seen during a short listen, with their rates."""
+    """List live nodes (and the robot each serves) and the keys: those seen during a short listen with
+    their rates, latched ones (map, waypoints, policy) by a query, and quiet ones of the live nodes."""
+    if not duration > 0:
+        fail(f"--duration must be a positive number of seconds, not {duration}")
     keys = make_keys(ns)
     session = _open(connect, listen, mode, zenoh_config)
     counts: dict[str, int] = defaultdict(int)
     sizes: dict[str, int] = defaultdict(int)
+    latched: dict[str, int] = {}
     lock = threading.Lock()
 
     def seen(payload: bytes, key: str) -> None:
@@ -49,31 +86,58 @@ def topics(
             counts[key] += 1
             sizes[key] += len(payload)
 
+    t0 = time.monotonic()
     sub = Subscriber(session, keys.everything, None, seen, qos=QoS.COMMAND, raw=True)
     time.sleep(min(0.5, duration))
-    nodes = []
-    for reply in session.liveliness().get(keys.alive_all, timeout=1.0):
-        if reply.ok is not None:
-            parsed = parse_alive(str(reply.ok.key_expr))
-            if parsed:
-                nodes.append(parsed)
-    time.sleep(max(0.0, duration - 0.5))
+    nodes = live_nodes(session, keys)
+    for pattern in LATCHED:
+        try:
+            for reply in session.get(f"{ns}/{pattern}", timeout=1.0):
+                if reply.ok is not None:
+                    latched[str(reply.ok.key_expr)] = len(reply.ok.payload.to_bytes())
+        except Exception:
+            pass
+    time.sleep(max(0.0, duration - (time.monotonic() - t0)))
     sub.close()
     session.close()
-    console = Console()
+    with lock:
+        counts_, sizes_ = dict(counts), dict(sizes)
+    # who publishes / reads each key, from the contract, for the nodes that are alive
+    roles: dict[str, list[str]] = defaultdict(list)
+    for service, _nid, robots in nodes:
+        for robot in robots:
+            for role, leaves in SERVICE_KEYS.get(service, {}).items():
+                for leaf in leaves:
+                    entry = f"{role} {service}"
+                    key = _key_of(keys, robot, leaf)
+                    if entry not in roles[key]:
+                        roles[key].append(entry)
+    console = Console(width=None if sys.stdout.isatty() else 160)
     t = Table(title=f"live nodes in '{ns}'")
-    t.add_column("service")
-    t.add_column("id")
-    for service, nid in sorted(nodes):
-        t.add_row(service, nid)
-    console.print(t)
-    t = Table(title=f"keys seen in {duration:.1f} s")
-    for c in ("key", "type", "messages", "rate (Hz)", "bytes/msg"):
+    for c in ("service", "id", "robot"):
         t.add_column(c)
-    for key in sorted(counts):
+    for service, nid, robots in nodes:
+        t.add_row(service, nid, ", ".join(robots) or "-")
+    console.print(t)
+    t = Table(title=f"keys in '{ns}' ({duration:.1f} s listen, latched keys queried)")
+    for c in ("key", "type", "messages", "rate (Hz)", "bytes/msg", "state", "live nodes"):
+        t.add_column(c)
+    for key in sorted(set(counts_) | set(latched) | set(roles)):
         mt = message_for_key(key)
-        n = counts[key]
-        t.add_row(key, mt.TYPE if mt else "?", str(n), f"{n / duration:.1f}", str(sizes[key] // max(n, 1)))
+        n = counts_.get(key, 0)
+        if n:
+            state = "streaming" if n / duration >= 1.0 else "occasional"
+            size = sizes_[key] // n
+        elif key in latched:
+            state, size = "latched (answers queries)", latched[key]
+        elif any(r.startswith("pub ") for r in roles.get(key, ())):
+            state, size = "quiet (sent on events)", None
+        else:
+            state, size = "read, no publisher heard", None
+        if n and key in latched:
+            state += ", latched"
+        t.add_row(key, mt.TYPE if mt else "?", str(n), f"{n / duration:.1f}" if n else "-",
+                  str(size) if size is not None else "-", state, "; ".join(roles.get(key, ())) or "-")
     console.print(t)
 
 

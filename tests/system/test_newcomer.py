@@ -64,3 +64,30 @@ def test_readmes_point_only_at_files_in_the_repository():
             if "://" in target:
                 continue
             assert (readme.parent / target).resolve().exists(), f"{readme.name} links {target}"
+
+
+def test_topics_lists_latched_and_quiet_keys_and_the_robot_each_node_serves(rendezvous, ns):
+    """A planner for robot r7 that sent its path once, before the listen, and has sent no status:
+    `agv topics` still lists its waypoints (latched: answered a query), its quiet nav_status and the
+    goal it reads, and says the node serves r7."""
+    import numpy as np
+
+    from common.keys import Keys
+    from common.messages import Path
+    from common.node import Node
+    from common.transport import ZenohOptions
+    from tests.conftest import child_env
+
+    keys = Keys(ns, "r7")
+    node = Node("global_planner", ZenohOptions(listen=(rendezvous,)), keys, node_id="gp1")
+    try:
+        node.latched(keys.waypoints, Path).put(Path(1.0, "g1", "astar", "ok", np.zeros((3, 2), np.float32)))
+        r = _agv("topics", "--ns", ns, "--duration", "1.5", env=child_env(rendezvous))
+    finally:
+        node.close()
+    assert r.returncode == 0, r.stderr
+    rows = {ln.split("│")[1].strip(): ln for ln in r.stdout.splitlines() if ln.count("│") > 3}
+    assert "r7" in rows["global_planner"] and "gp1" in rows["global_planner"]
+    assert "latched" in rows[f"{ns}/r7/waypoints"] and "Path" in rows[f"{ns}/r7/waypoints"]
+    assert "quiet" in rows[f"{ns}/r7/nav_status"] and "NavStatus" in rows[f"{ns}/r7/nav_status"]
+    assert "sub global_planner" in rows[f"{ns}/r7/goal"]
