@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.codec import DecodeError
+from common.codec import MAX_ARRAY_ELEMENTS, DecodeError
 from common.messages import Goal, OccupancyGrid, Odometry, Path, Replan
 
 
@@ -153,3 +153,22 @@ def pose_blocked(data: np.ndarray, resolution: float, origin: tuple[float, float
     if not (0 <= row < h and 0 <= col < w):
         return True
     return int(data[row, col]) >= 50
+
+
+@dataclass(frozen=True)
+class WorldLimits:
+    """What a world file (services/sim/world.py) may ask for."""
+
+    coord_limit: float = 1e3  # m: bounds within +-1 km
+    resolution: float = 0.05  # m: the map the sim publishes (DESIGN.md section 4)
+    # the map must fit one message (common/codec.py MAX_ARRAY_ELEMENTS: 8 Mi cells, e.g. 144 x 144 m),
+    # so it is under the planner's 64 Mi-cell bound too
+    max_cells: int = MAX_ARRAY_ELEMENTS
+    max_obstacles: int = 10_000  # walls + boxes + cylinders
+    max_movers: int = 100
+    max_waypoints: int = 1_000  # per mover
+    max_starts: int = 100
+    max_file_bytes: int = 4 * 1024 * 1024  # 10,000 obstacles take under 1 MB of TOML
+
+
+WORLD_LIMITS = WorldLimits()

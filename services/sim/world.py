@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from common.bounds import WORLD_LIMITS
+
 WORLDS_DIR = Path(__file__).parent / "worlds"
 PERIMETER_THICKNESS = 0.1
 OBSTACLE_HEIGHT = 0.5
@@ -262,6 +264,9 @@ def load_world(world: str | Path) -> World:
     path = resolve_world(world)
     source = str(path)
     try:
+        size = path.stat().st_size
+        if size > WORLD_LIMITS.max_file_bytes:  # refuse before parsing: 10^6 boxes took 491 s, 11.9 GB
+            raise WorldError(f"{source}: {size} bytes, over the bound {WORLD_LIMITS.max_file_bytes} for a world file")
         raw = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise WorldError(f"{source}: not valid TOML: {str(e).splitlines()[0]}") from None
@@ -280,6 +285,7 @@ def parse_world(raw: dict[str, Any], source: str = "<world>", default_name: str 
     if xmax <= xmin or ymax <= ymin:
         raise ctx.err("bounds", f"need xmin < xmax and ymin < ymax, got {[xmin, ymin, xmax, ymax]}")
     bounds = (xmin, ymin, xmax, ymax)
+    _check_size(ctx, raw, bounds)
     perimeter = raw.get("perimeter", True)
     if not isinstance(perimeter, bool):
         raise ctx.err("perimeter", f"must be true or false, got {perimeter!r}")
@@ -317,6 +323,34 @@ def parse_world(raw: dict[str, Any], source: str = "<world>", default_name: str 
     for entry, (x, y, _) in [("start", start)] + [(f"starts[{i}]", s) for i, s in enumerate(starts)]:
         _check_start(ctx, entry, w, labels, x, y)
     return w
+
+
+def _check_size(ctx: _Ctx, raw: dict[str, Any], bounds: tuple[float, float, float, float]) -> None:
+    """World size and entry counts within WORLD_LIMITS, checked before any entry is built.
+
+    Unbounded, bounds of +-1e9 asked for a 298 GiB raster (a traceback, and `agv up` restarted the
+    sim forever) and 10^6 boxes took 491 s and 11.9 GB to load."""
+    lim = WORLD_LIMITS
+    if max(abs(v) for v in bounds) > lim.coord_limit:
+        raise ctx.err("bounds", f"{list(bounds)} reaches beyond +-{lim.coord_limit:g} m")
+    xmin, ymin, xmax, ymax = bounds
+    cells = round((xmax - xmin) / lim.resolution) * round((ymax - ymin) / lim.resolution)
+    if cells > lim.max_cells:
+        raise ctx.err("bounds", f"{xmax - xmin:g} x {ymax - ymin:g} m makes a {lim.resolution} m map of {cells} cells, "
+                                f"over the bound {lim.max_cells}")
+    counts = {kind: len(raw[kind]) for kind in ("wall", "box", "cylinder", "mover", "starts")
+              if isinstance(raw.get(kind), list)}
+    n_static = counts.get("wall", 0) + counts.get("box", 0) + counts.get("cylinder", 0)
+    if n_static > lim.max_obstacles:
+        raise ctx.err("top level", f"{n_static} walls, boxes and cylinders, over the bound {lim.max_obstacles}")
+    if counts.get("mover", 0) > lim.max_movers:
+        raise ctx.err("mover", f"{counts['mover']} movers, over the bound {lim.max_movers}")
+    if counts.get("starts", 0) > lim.max_starts:
+        raise ctx.err("starts", f"{counts['starts']} starts, over the bound {lim.max_starts}")
+    for i, m in enumerate(raw.get("mover", []) if "mover" in counts else []):
+        wps = m.get("waypoints") if isinstance(m, dict) else None
+        if isinstance(wps, list) and len(wps) > lim.max_waypoints:
+            raise ctx.err(f"mover[{i}]", f"{len(wps)} waypoints, over the bound {lim.max_waypoints}")
 
 
 def _start(ctx: _Ctx, entry: str, value: Any) -> tuple[float, float, float]:

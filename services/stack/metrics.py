@@ -46,7 +46,15 @@ def _num_list(v: Any, n: tuple[int, ...], where: str) -> tuple[float, ...]:
     return tuple(float(x) for x in v)
 
 
+MAX_EPISODES = 100_000
+MAX_SEED = 2**63 - 1  # numpy's seeds are non-negative; msgpack carries 64-bit integers
+
+
 def load_scenarios(path: str | Path) -> Scenarios:
+    """Parse and check a scenario file; every problem is a one-line ScenarioError naming the file.
+
+    Starts must lie inside the world's bounds and clear of its static obstacles, goals inside the
+    bounds: the sim refuses such a start anyway, and a goal at 1e18 broke the planner."""
     p = Path(path)
     try:
         raw = json.loads(p.read_text())
@@ -68,6 +76,8 @@ def load_scenarios(path: str | Path) -> Scenarios:
     eps = raw.get("episodes")
     if not isinstance(eps, list) or not eps:
         raise ScenarioError(f"{p}: 'episodes' must be a non-empty list")
+    if len(eps) > MAX_EPISODES:
+        raise ScenarioError(f"{p}: {len(eps)} episodes, over the bound {MAX_EPISODES}")
     out = []
     for i, e in enumerate(eps):
         where = f"{p}: episodes[{i}]"
@@ -77,10 +87,30 @@ def load_scenarios(path: str | Path) -> Scenarios:
         if len(start) == 2:
             start = (*start, 0.0)
         seed = e.get("seed", i)
-        if not isinstance(seed, int) or isinstance(seed, bool):
-            raise ScenarioError(f"{where}.seed must be an integer")
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+            raise ScenarioError(f"{where}.seed must be an integer in [0, 2^63)")
         out.append(Episode(start, _num_list(e["goal"], (2,), f"{where}.goal"), seed))  # type: ignore[arg-type]
+    _check_in_world(p, world, out)
     return Scenarios(world, float(tl), tuple(out))
+
+
+def _check_in_world(p: Path, world_name: str, episodes: list[Episode]) -> None:
+    from services.sim.world import ROBOT_RADIUS, WorldError, clearance, load_world
+
+    try:
+        world = load_world(world_name)
+    except WorldError as e:
+        raise ScenarioError(f"{p}: world: {e}") from None
+    xmin, ymin, xmax, ymax = world.bounds
+    for i, e in enumerate(episodes):
+        where = f"{p}: episodes[{i}]"
+        (sx, sy, _), (gx, gy) = e.start, e.goal
+        if not (xmin < sx < xmax and ymin < sy < ymax):
+            raise ScenarioError(f"{where}.start {[sx, sy]} lies outside the bounds {list(world.bounds)} of {world.name}")
+        if clearance(world, sx, sy) < ROBOT_RADIUS:
+            raise ScenarioError(f"{where}.start {[sx, sy]} puts the robot inside an obstacle of {world.name}")
+        if not (xmin <= gx <= xmax and ymin <= gy <= ymax):
+            raise ScenarioError(f"{where}.goal {[gx, gy]} lies outside the bounds {list(world.bounds)} of {world.name}")
 
 
 def save_scenarios(s: Scenarios, path: str | Path, description: str = "") -> None:
