@@ -146,6 +146,8 @@ def echo(
     count: Annotated[int, typer.Option("--count", "-n", help="stop after N messages (0 = forever)")] = 0,
     timeout: Annotated[float, typer.Option(help="give up after this many seconds (0 = never)")] = 0.0,
     full: Annotated[bool, typer.Option("--full", help="print whole arrays")] = False,
+    hint_after: Annotated[float, typer.Option(help="seconds of silence before a hint on stderr (no publisher "
+                                                   "seen, and the live keys close to KEY; 0 = none)")] = 2.0,
     connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
 ) -> None:
     """Decode and print the messages on KEY, one JSON object per line (like ros2 topic echo)."""
@@ -166,11 +168,34 @@ def echo(
 
     # latched topics (map, waypoints) answer queries with their latest value, like ROS transient local
     latched = expected in (m.OccupancyGrid, m.Path)
+    heard: dict[str, int] = defaultdict(int)  # every key heard meanwhile, for the hint
+    hlock = threading.Lock()
+
+    def hear(_payload: bytes, k: str) -> None:
+        with hlock:
+            heard[k] += 1
+
+    probe = Subscriber(session, "**", None, hear, qos=QoS.COMMAND, raw=True) if hint_after > 0 else None
     sub = Subscriber(session, key, expected, show, qos=QoS.COMMAND, fetch_latest=latched)
+    t0 = time.monotonic()
     try:
-        done.wait(timeout if timeout > 0 else None)
+        while not done.is_set():
+            left = t0 + timeout - time.monotonic() if timeout > 0 else 0.2
+            if left <= 0:
+                break
+            done.wait(min(0.2, left))
+            if probe is not None and (n[0] or time.monotonic() - t0 >= hint_after):
+                probe.close()
+                probe = None
+                if not n[0]:
+                    with hlock:
+                        live = dict(heard)
+                    live.update(_latched_keys(session))
+                    print(_silent_hint(key, time.monotonic() - t0, live, sub.stats), file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         pass
+    if probe is not None:
+        probe.close()
     sub.close()
     session.close()
     rejected = sum(c["rejected"] for c in sub.stats.snapshot().values())
@@ -178,6 +203,38 @@ def echo(
         print(f"{rejected} payloads on {key} were not valid messages and were dropped", file=sys.stderr)
     if count and n[0] < count:
         raise typer.Exit(1)
+
+
+def _silent_hint(key: str, waited: float, live: dict[str, int], stats) -> str:
+    """One line: nothing valid arrived on ``key``; which live keys look like it."""
+    import difflib
+
+    rejected = sum(c["rejected"] for c in stats.snapshot().values())
+    head = f"no message on {key} in {waited:.0f} s"
+    if rejected:
+        return f"{head}: {rejected} payloads arrived but were not valid messages for the key (still listening)"
+    head += ": no publisher seen"
+    if message_for_key(key) is None and "*" not in key:
+        head += f" ({key} is not a key of the contract)"
+    elif (message_for_key(key) or m.Odometry).TYPE in ("Goal", "Path", "NavStatus", "Replan"):
+        head += " (it is sent on events only)"
+    if not live:
+        return head + "; nothing else is heard either: is the stack up (agv up)? (still listening)"
+    near = sorted(live, key=lambda k: (-difflib.SequenceMatcher(None, key, k).ratio(), k))[:4]
+    return head + "; live keys close to it: " + ", ".join(near) + " (still listening)"
+
+
+def _latched_keys(session) -> dict[str, int]:
+    """Keys that answer a query for their latest value (map, waypoints, policy), in any namespace."""
+    out: dict[str, int] = {}
+    for pattern in LATCHED:
+        try:
+            for reply in session.get(f"*/{pattern}", timeout=0.5):
+                if reply.ok is not None:
+                    out[str(reply.ok.key_expr)] = 1
+        except Exception:
+            pass
+    return out
 
 
 def router(

@@ -91,3 +91,42 @@ def test_topics_lists_latched_and_quiet_keys_and_the_robot_each_node_serves(rend
     assert "latched" in rows[f"{ns}/r7/waypoints"] and "Path" in rows[f"{ns}/r7/waypoints"]
     assert "quiet" in rows[f"{ns}/r7/nav_status"] and "NavStatus" in rows[f"{ns}/r7/nav_status"]
     assert "sub global_planner" in rows[f"{ns}/r7/goal"]
+
+
+def test_echo_on_a_silent_key_says_so_and_names_the_live_keys_close_to_it(rendezvous, ns):
+    """A typo (odm) gets, after about 2 s, one line on stderr: no publisher seen, and the live key it
+    meant; the echo goes on listening until its timeout."""
+    import threading
+    import time
+
+    from common.keys import Keys
+    from common.messages import Odometry
+    from common.node import Node
+    from common.transport import ZenohOptions
+    from tests.conftest import child_env
+
+    keys = Keys(ns, "r0")
+    node = Node("probe", ZenohOptions(listen=(rendezvous,)), keys)
+    pub = node.publisher(keys.odom, Odometry)
+    stop = threading.Event()
+
+    def stream():
+        while not stop.is_set():
+            pub.put(Odometry(1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            time.sleep(0.05)
+
+    t = threading.Thread(target=stream, daemon=True)
+    t.start()
+    try:
+        r = _agv("echo", f"{ns}/r0/odm", "--timeout", "4", "-n", "1", env=child_env(rendezvous))
+        quiet = _agv("echo", f"{ns}/r0/odom", "--timeout", "4", "-n", "3", env=child_env(rendezvous))
+    finally:
+        stop.set()
+        t.join()
+        node.close()
+    assert r.returncode == 1 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert f"no message on {ns}/r0/odm" in lines[0] and "no publisher seen" in lines[0]
+    assert f"close to it: {ns}/r0/odom" in lines[0]
+    assert quiet.returncode == 0 and quiet.stderr == "" and len(quiet.stdout.splitlines()) == 3  # no hint
