@@ -53,19 +53,63 @@ class ZenohOptions:
             raise ValueError(f"--mode must be peer, client or router, not {self.mode!r}")
 
 
+# zenoh reports a key a file leaves out as null, except the listen endpoints, whose unset value is
+# this per-mode table (listening on every interface: never our default)
+_UNSET_LISTEN = json.loads(zenoh.Config().get_json("listen/endpoints"))
+
+
+@dataclass(frozen=True)
+class _FileFacts:
+    """What a --zenoh-config file decides itself; everything else gets our safe default."""
+
+    mode: str | None
+    sets_listen: bool
+    sets_connect: bool
+
+
+def _load_file(path: str) -> tuple[zenoh.Config, _FileFacts]:
+    try:
+        conf = zenoh.Config.from_file(path)
+    except Exception as e:
+        # zenoh's message draws the offending line over several lines: keep ours to one
+        detail = " ".join(" ".join(str(e).split()).split(" at /")[:1])
+        raise ValueError(f"{path}: not a valid zenoh config: {detail}") from None
+    mode = json.loads(conf.get_json("mode"))
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    connect = json.loads(conf.get_json("connect/endpoints"))
+    return conf, _FileFacts(mode, listen != _UNSET_LISTEN, connect not in ([], None))
+
+
+def effective_mode(opts: ZenohOptions) -> str:
+    """The config file's mode when it sets one, else --mode."""
+    if opts.config_file:
+        mode = _load_file(opts.config_file)[1].mode
+        if mode is not None:
+            return mode
+    return opts.mode
+
+
 def build_config(opts: ZenohOptions, listen: Iterable[str] | None = None,
                  connect: Iterable[str] | None = None) -> zenoh.Config:
-    """A zenoh Config from a file (if given) with our safe defaults on top of anything it leaves out."""
+    """A zenoh Config: a --zenoh-config file merged over our safe defaults.
+
+    The file decides what it sets; what it leaves out keeps the defaults (peer mode or --mode,
+    multicast scouting off, gossip on, listening on 127.0.0.1 only), so a file that only sets, say,
+    timestamping does not turn multicast on or listen on every interface (zenoh's own defaults)."""
+    facts = _FileFacts(None, False, False)
     if opts.config_file:
-        try:
-            conf = zenoh.Config.from_file(opts.config_file)
-        except Exception as e:
-            raise ValueError(f"{opts.config_file}: not a valid zenoh config: {e}") from None
+        conf, facts = _load_file(opts.config_file)
     else:
         conf = zenoh.Config()
+    mode = facts.mode or opts.mode
+    if facts.mode is None:
         conf.insert_json5("mode", json.dumps(opts.mode))
+    if json.loads(conf.get_json("scouting/multicast/enabled")) is None:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if json.loads(conf.get_json("scouting/gossip/enabled")) is None:
         conf.insert_json5("scouting/gossip/enabled", "true")
+    if listen is None and not facts.sets_listen:
+        listen = [] if mode == "client" else [rendezvous_endpoint()] if mode == "router" else [LOOPBACK_ANY_PORT]
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect is not None:
@@ -77,17 +121,21 @@ def open_session(opts: ZenohOptions = ZenohOptions()) -> zenoh.Session:
     """Open a session; with no explicit endpoints, become the rendezvous or connect to it."""
     listen = list(opts.listen) or None
     connect = list(opts.connect) or None
-    if opts.config_file and listen is None and connect is None:
-        return zenoh.open(build_config(opts))
+    mode = opts.mode
+    if opts.config_file:
+        facts = _load_file(opts.config_file)[1]
+        mode = facts.mode or opts.mode
+        if listen is None and connect is None and (facts.sets_listen or facts.sets_connect):
+            return zenoh.open(build_config(opts))  # the file places this session (defaults merged)
     rdv = rendezvous_endpoint()
-    if opts.mode == "client":
+    if mode == "client":
         return zenoh.open(build_config(opts, listen=[], connect=connect or [rdv]))
     if listen is None and connect is None:
         try:  # first process on this machine: listen at the rendezvous
             return zenoh.open(build_config(opts, listen=[rdv], connect=[]))
         except zenoh.ZError:
             return zenoh.open(build_config(opts, listen=[LOOPBACK_ANY_PORT], connect=[rdv]))
-    default_listen = [rdv] if opts.mode == "router" else [LOOPBACK_ANY_PORT]
+    default_listen = [rdv] if mode == "router" else [LOOPBACK_ANY_PORT]
     return zenoh.open(build_config(opts, listen=listen or default_listen, connect=connect or []))
 
 
