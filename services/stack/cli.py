@@ -166,7 +166,10 @@ def goal(
 
     sub = Subscriber(session, keys.nav_status, m.NavStatus, on_status, QoS.COMMAND)
     pub = Publisher(session, keys.goal, m.Goal, QoS.COMMAND)
-    pub.wait_matched(5.0)
+    pub.wait_matched(5.0)  # the planner's subscription; by then the session has met the stack's peers
+    missing = missing_stack(session, keys)
+    if missing:
+        print(f"warning: {missing}; the goal waits for them (agv up starts the whole stack)", file=sys.stderr)
     time.sleep(0.2)
     pub.put(m.Goal(0.0, goal_id, float(x), float(y)))
     console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
@@ -174,19 +177,25 @@ def goal(
     code = 0
     if wait:
         t0 = time.monotonic()
-        with console.status("waiting for the planner...") as status:
+        next_check = t0 + 2.0
+        with console.status(f"waiting: {missing}" if missing else "waiting for the planner...") as status:
             while not done.wait(0.2):
                 s = latest.get("s")
                 el = time.monotonic() - t0
                 if s is not None:
                     status.update(f"{s.state}: waypoint {s.waypoint_index}/{s.n_waypoints}, "
                                   f"{s.distance_to_goal:.2f} m to go, {el:.0f} s {s.detail}")
+                elif missing and time.monotonic() >= next_check:  # say when they come up
+                    next_check = time.monotonic() + 2.0
+                    missing = missing_stack(session, keys)
+                    status.update(f"waiting: {missing}" if missing else "waiting for the planner...")
                 if el > timeout:
                     break
         s = latest.get("s")
         outcome = s.state if s is not None and done.is_set() else "timeout"
         el = time.monotonic() - t0
-        print(f"goal {goal_id}: {outcome} after {el:.1f} s" + (f" ({s.detail})" if s and s.detail else ""))
+        why = f" ({s.detail})" if s and s.detail else (f" ({missing})" if s is None and missing else "")
+        print(f"goal {goal_id}: {outcome} after {el:.1f} s{why}")
         code = 0 if outcome == "reached" else 1
     sub.close()
     pub.close()
@@ -194,6 +203,27 @@ def goal(
     raise typer.Exit(code)
 
 
+
+
+STACK_PARTS = (("sim", "sim", "agv sim"), ("global_planner", "planner", "agv planner"),
+               ("local_controller", "controller", "agv controller"))
+
+
+def missing_stack(session, keys) -> str:
+    """'' when a sim, a planner and a controller serve ``keys.robot`` (their liveliness tokens),
+    else which are missing, in words: 'no controller (agv controller) alive for robot r0 in 'agv''."""
+    from services.tools.cli import live_nodes
+
+    nodes = live_nodes(session, keys)
+    gone = []
+    for service, word, command in STACK_PARTS:
+        if any(n[0] == service and keys.robot in n[2] for n in nodes):
+            continue
+        others = sorted({r for n in nodes if n[0] == service for r in n[2]})
+        gone.append(f"no {word} ({command})" + (f", only one for {', '.join(others)}" if others else ""))
+    if not gone:
+        return ""
+    return f"{', '.join(gone)} alive for robot {keys.robot} in '{keys.ns}'"
 
 
 def _run_eval(runner, scen, limit: int, label: str):

@@ -130,3 +130,46 @@ def test_echo_on_a_silent_key_says_so_and_names_the_live_keys_close_to_it(rendez
     assert f"no message on {ns}/r0/odm" in lines[0] and "no publisher seen" in lines[0]
     assert f"close to it: {ns}/r0/odom" in lines[0]
     assert quiet.returncode == 0 and quiet.stderr == "" and len(quiet.stdout.splitlines()) == 3  # no hint
+
+
+def _nodes(rendezvous, ns, services, robot="r0"):
+    from common.keys import Keys
+    from common.node import Node
+    from common.transport import ZenohOptions
+
+    first = Node(services[0], ZenohOptions(listen=(rendezvous,)), Keys(ns, robot))
+    return [first] + [Node(s, ZenohOptions(connect=(rendezvous,)), Keys(ns, robot)) for s in services[1:]]
+
+
+@pytest.mark.parametrize("alive, robot, said", [
+    (("sim", "global_planner"), "r0", "no controller (agv controller) alive for robot r0"),
+    (("sim",), "r0", "no planner (agv planner), no controller (agv controller) alive for robot r0"),
+    (("sim", "global_planner", "local_controller"), "r1", "no sim (agv sim), only one for r1"),
+])
+def test_goal_wait_says_which_part_of_the_stack_is_missing(rendezvous, ns, alive, robot, said):
+    """Liveliness tokens ({ns}/{robot}/alive/{service}/{id}) of stand-in nodes: `agv goal --wait`
+    names the parts that serve no node for its robot, at once and in its final line."""
+    from tests.conftest import child_env
+
+    nodes = _nodes(rendezvous, ns, alive, robot)
+    try:
+        r = _agv("goal", "1", "1", "--wait", "--timeout", "2", "--ns", ns, env=child_env(rendezvous))
+    finally:
+        for n in nodes:
+            n.close()
+    assert r.returncode == 1
+    warning = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(warning) == 1 and said in warning[0], r.stderr
+    assert "timeout" in r.stdout and said in r.stdout
+
+
+def test_goal_with_the_whole_stack_alive_warns_of_nothing(rendezvous, ns):
+    from tests.conftest import child_env
+
+    nodes = _nodes(rendezvous, ns, ("sim", "global_planner", "local_controller"))
+    try:
+        r = _agv("goal", "1", "1", "--ns", ns, env=child_env(rendezvous))
+    finally:
+        for n in nodes:
+            n.close()
+    assert r.returncode == 0 and "warning" not in r.stderr and "sent" in r.stderr, r.stderr
