@@ -47,6 +47,8 @@ M = TypeVar("M", bound=Message)
 # services that serve one robot (or several: ``Node.serve_robot``) also declare the token
 # ``{ns}/{robot}/alive/{service}/{id}``, so `agv topics` and `agv goal` can tell which robot a node serves
 ROBOT_SERVICES = frozenset({"sim", "global_planner", "local_controller"})
+# "0": no periodic per-key counter lines (`agv up` and `agv demo` set it for their children unless --stats)
+STATS_LOG_ENV = "AGV_LOG_STATS"
 
 # set by the supervisor (services/stack/supervisor.py) for each child it starts
 HEARTBEAT_FILE_ENV = "AGV_HEARTBEAT_FILE"
@@ -188,7 +190,8 @@ class Node:
                 self.log_stats()
 
     def log_stats(self) -> None:
-        for key, c in sorted(self.stats.snapshot().items()):
+        quiet = os.environ.get(STATS_LOG_ENV, "1") == "0"  # `agv up` without --stats
+        for key, c in () if quiet else sorted(self.stats.snapshot().items()):
             self.log.info("%s received=%d rejected=%d published=%d dropped=%d", key, c["received"],
                           c["rejected"], c["published"], c["dropped"])
         if self.loop_errors:

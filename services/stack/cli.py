@@ -86,11 +86,13 @@ def up(
     seed: Annotated[int, typer.Option(help="sim seed")] = 0,
     clock: Annotated[str, typer.Option(help="realtime | lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option(help="real-time factor (realtime clock)")] = 1.0,
+    stats: Annotated[bool, typer.Option("--stats", help="each service logs its per-key counters every 10 s")] = False,
     robot: RobotOpt = DEFAULT_ROBOT, ns: NsOpt = DEFAULT_NS,
     connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
 ) -> None:
     """Start sim, planner and controller as supervised processes (a crashed one is restarted)."""
     setup_logging()
+    _quiet_counters(stats)
     from common.transport import rendezvous_endpoint
     from services.stack.supervisor import Supervisor
 
@@ -106,6 +108,16 @@ def up(
     specs = stack_specs(world, planner, controller, ns, robot, seed, clock, rtf,
                         _zenoh_args(connect, listen, mode, zenoh_config), router)
     Supervisor(specs).run()
+
+
+def _quiet_counters(stats: bool) -> None:
+    """The services' 10-second counter lines drown the stack's own output: opt-in (--stats).
+    The children inherit the setting (`agv topics` shows the same counts live)."""
+    import os
+
+    from common.node import STATS_LOG_ENV
+
+    os.environ[STATS_LOG_ENV] = "1" if stats else "0"
 
 
 def _endpoint_in_use(endpoint: str) -> bool:
@@ -355,6 +367,7 @@ def demo(
     from services.stack.plot import plot_trajectories
 
     setup_logging("WARNING")
+    _quiet_counters(False)
     _check_algos(planner, controller)
     _check_world(world)
     folder = Path(out) if out else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")

@@ -173,3 +173,53 @@ def test_goal_with_the_whole_stack_alive_warns_of_nothing(rendezvous, ns):
         for n in nodes:
             n.close()
     assert r.returncode == 0 and "warning" not in r.stderr and "sent" in r.stderr, r.stderr
+
+
+COUNTING_NODE = """
+import sys, threading
+from common.keys import Keys
+from common.messages import Goal
+from common.node import Node
+from common.transport import ZenohOptions
+from common.node import setup_logging
+setup_logging()
+node = Node("probe", ZenohOptions(listen=(sys.argv[1],)), Keys(sys.argv[2]), stats_period=0.2)
+node.publisher(Keys(sys.argv[2]).goal, Goal).put(Goal(0.0, "g", 1.0, 1.0))
+threading.Timer(1.5, node.stop_event.set).start()
+node.spin()
+node.close()
+"""
+
+
+@pytest.mark.parametrize("setting, lines", [(None, True), ("1", True), ("0", False)])
+def test_counter_lines_are_opt_in_under_agv_up(rendezvous, ns, setting, lines):
+    import os
+
+    from tests.conftest import child_env
+
+    env = child_env(rendezvous)
+    env.pop("AGV_LOG_STATS", None)
+    if setting is not None:
+        env["AGV_LOG_STATS"] = setting
+    r = subprocess.run([sys.executable, "-c", COUNTING_NODE, rendezvous, ns], env=env, capture_output=True,
+                       text=True, timeout=60, cwd=os.getcwd())
+    assert r.returncode == 0, r.stderr
+    assert ("received=" in r.stderr) == lines, r.stderr
+
+
+@pytest.mark.parametrize("args, value", [((), "0"), (("--stats",), "1")])
+def test_agv_up_hands_its_children_quiet_counters_unless_stats(monkeypatch, rendezvous, args, value):
+    """What `agv up` puts in the environment its supervised children inherit (no processes started)."""
+    import os
+
+    from typer.testing import CliRunner
+
+    import services.stack.supervisor as supervisor
+    from services.cli import app
+
+    monkeypatch.setenv("AGV_LOG_STATS", "unset")  # restored after the test
+    seen = []
+    monkeypatch.setattr(supervisor.Supervisor, "run", lambda self, *a, **k: seen.append(os.environ["AGV_LOG_STATS"]) or 0)
+    res = CliRunner().invoke(app, ["up", "--world", "arena", "--planner", "astar", "--controller", "pid", *args])
+    assert res.exit_code == 0, res.output
+    assert seen == [value]
