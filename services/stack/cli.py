@@ -107,7 +107,8 @@ def up(
         router, connect = None, [rendezvous_endpoint()]
     specs = stack_specs(world, planner, controller, ns, robot, seed, clock, rtf,
                         _zenoh_args(connect, listen, mode, zenoh_config), router)
-    Supervisor(specs).run()
+    # 1 when the supervisor gave a service up (it said why in one line): docker or systemd sees it
+    raise typer.Exit(Supervisor(specs).run())
 
 
 def _quiet_counters(stats: bool) -> None:
