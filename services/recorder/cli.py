@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from contextlib import contextmanager
 from typing import Annotated
 
 import typer
@@ -84,13 +85,48 @@ def replay(
         node.wait_for_subscribers(wait)
         print(f"replaying {len(records)} messages ({span:.1f} s recorded) at rate {rate}",
               file=sys.stderr, flush=True)
-        sent = node.run(rate, loops=0 if loop else 1)
+        with _replay_progress(node, len(records), span, rate, loop):
+            sent = node.run(rate, loops=0 if loop else 1)
     except KeyboardInterrupt:
         sent = -1
     finally:
         node.close()
     if sent >= 0:
         print(f"replayed {sent} messages", file=sys.stderr)
+
+
+@contextmanager
+def _replay_progress(node, total: int, span: float, rate: float, loop: bool):
+    """A progress bar on stderr (messages sent of the recording, elapsed, time left), fed from the
+    node's published counters by a thread of its own while ``node.run`` publishes."""
+    import threading
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    def sent() -> int:
+        return sum(int(c["published"]) for c in node.node.stats.snapshot().values())
+
+    columns = [TextColumn("replay"), BarColumn(), MofNCompleteColumn(), TextColumn("messages"),
+               TimeElapsedColumn()]
+    if not loop:
+        columns.append(TimeRemainingColumn())
+    stop = threading.Event()
+    with Progress(*columns, console=Console(stderr=True), transient=False) as prog:
+        task = prog.add_task("replay", total=None if loop else total)
+
+        def feed() -> None:
+            while not stop.wait(0.1):
+                prog.update(task, completed=sent())
+
+        t = threading.Thread(target=feed, name="replay-progress", daemon=True)
+        t.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            t.join(1.0)
+            prog.update(task, completed=sent())
 
 
 def export(

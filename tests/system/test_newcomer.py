@@ -223,3 +223,22 @@ def test_agv_up_hands_its_children_quiet_counters_unless_stats(monkeypatch, rend
     res = CliRunner().invoke(app, ["up", "--world", "arena", "--planner", "astar", "--controller", "pid", *args])
     assert res.exit_code == 0, res.output
     assert seen == [value]
+
+
+def test_replay_shows_its_progress_on_stderr(tmp_path, rendezvous, ns):
+    """`agv replay` draws a progress bar (messages sent of the recording) on stderr; stdout stays empty."""
+    from common import codec
+    from common.messages import Odometry
+    from services.recorder.core import McapRecorder
+    from tests.conftest import child_env
+
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(str(path))
+    for i in range(40):
+        rec.add(f"{ns}/r0/odom", codec.encode(Odometry(0.1 * i, 0.0, 0.0, 0.0, 0.0, 0.0)), 1_000_000_000 + i * 25_000_000)
+    rec.close()
+    r = _agv("replay", str(path), "--rate", "2", "--wait", "0", "--ns", ns, env=child_env(rendezvous))
+    assert r.returncode == 0, r.stderr
+    bar = [ln for ln in r.stderr.splitlines() if ln.startswith("replay ")]
+    assert bar and "40/40" in bar[-1] and "messages" in bar[-1], r.stderr
+    assert "replayed 40 messages" in r.stderr and r.stdout == ""
