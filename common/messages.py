@@ -125,16 +125,24 @@ class Goal(Message):
 
 
 PATH_STATUS = ("ok", "fallback", "no_path")
+# which stage of the planner produced the points (services/global_planner/core.py STAGES);
+# "" = not known: a v1 sender, a planner without stages (the stack's "direct"), or none ran
+PLAN_STAGES = ("", "policy", "skip", "retry", "fallback", "astar")
 
 
 @dataclass(frozen=True, eq=False)
 class Path(Message):
+    """v2 adds ``stage``; a v1 payload decodes with stage ""."""
+
     TYPE: ClassVar[str] = "Path"
+    VERSION: ClassVar[int] = 2
+    READS: ClassVar[frozenset[int]] = frozenset({1, 2})
     stamp: float
     goal_id: str
     planner: str
     status: str = choice(*PATH_STATUS)
     points: np.ndarray = array("<f4", 2, cols=2)
+    stage: str = added(2, "", *PLAN_STAGES)
 
 
 REPLAN_REASONS = ("blocked", "collision", "timeout", "manual")

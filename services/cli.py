@@ -21,6 +21,7 @@ _SERVICE_CLIS = (
     "services.trainer.dist_cli",
     "services.recorder.cli",
     "services.stack.cli",
+    "services.stack.plan_cli",
 )
 
 for _mod in _SERVICE_CLIS:

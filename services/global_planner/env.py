@@ -13,6 +13,16 @@ State (all normalised to about [-1, 1]):
   target, which the rays alone cannot tell;
 - the remaining shortest-path distance.
 
+``state="paper"`` (the ``sac-paper`` planner) replaces all of the above by the paper's state (PAPER.md,
+"Global planning: SAC": "the current exploration point (and the target)") plus what it sees of the
+map around the point, with nothing derived from the distance field:
+- the target relative to the point (dx, dy, distance), as above;
+- the point and the target in the map's extent, (p - centre) / half-size, in [-1, 1];
+- a ``patch_cells`` x ``patch_cells`` occupancy patch centred on the point: each value is the share
+  of blocked cells of the inflated cost map in a ``patch_res`` square (outside the map = blocked).
+The reward and the A* guide of training still use the shortest-path field (eq. (4)'s r_opt and the
+paper's "A* integrated in training"): that is how the policy is taught, not what it observes.
+
 Action [dx, dy] in [-1, 1]^2, times ``max_step`` (its norm clipped to ``max_step``).
 
 Reward, eq. (4): ``r_target`` when the point reaches the target (the target is within ``max_step``
@@ -38,6 +48,9 @@ import numpy as np
 from common.grid import CostMap
 
 
+STATES = ("field", "paper")
+
+
 @dataclass(frozen=True)
 class PlanEnvConfig:
     max_step: float = 0.5        # metres per exploration point
@@ -54,13 +67,22 @@ class PlanEnvConfig:
     a_euq: float = 0.1
     absolute_position: bool = False
     origin_start_prob: float = 0.5  # training: start at the map's start point this often, else random
+    state: str = "field"         # "field": rays + distance-field features; "paper": point, target, patch
+    patch_cells: int = 15        # state="paper": the patch is patch_cells x patch_cells values ...
+    patch_res: float = 0.2       # ... of patch_res metres each (15 x 0.2 = 3 m: six steps across)
 
     def __post_init__(self) -> None:
         if abs(self.a_opt + self.a_rat + self.a_euq - 1.0) > 1e-6:
             raise ValueError("eq. (4) weights a_opt + a_rat + a_euq must sum to 1")
+        if self.state not in STATES:
+            raise ValueError(f"state must be one of {', '.join(STATES)}, got {self.state!r}")
+        if self.patch_cells < 1 or self.patch_res <= 0:
+            raise ValueError("patch_cells must be >= 1 and patch_res > 0")
 
     @property
     def obs_dim(self) -> int:
+        if self.state == "paper":
+            return 7 + self.patch_cells ** 2
         return 4 + 2 * self.n_rays + (4 if self.absolute_position else 0)
 
 
@@ -100,8 +122,11 @@ class PlanningMap:
     def __init__(self, cm: CostMap, cfg: PlanEnvConfig = PlanEnvConfig()) -> None:
         self.cm = cm
         self.cfg = cfg
-        self.rays = ray_table(cm, cfg.n_rays, cfg.ray_range)
         self.dirs = directions(cfg.n_rays)
+        if cfg.state == "paper":
+            self._patch_table()
+        else:
+            self.rays = ray_table(cm, cfg.n_rays, cfg.ray_range)
         xmin, ymin, xmax, ymax = cm.grid.bounds
         self.centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
         self.half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
@@ -130,13 +155,44 @@ class PlanningMap:
         v = fields[idx.reshape(idx.shape + (1,) * (p.ndim - 2)), r, c]
         return np.where(free, v, np.inf)
 
+    def _patch_table(self) -> None:
+        """A summed-area table of the blocked cells, padded with blocked cells beyond the map, so a
+        patch value is four lookups whatever its size."""
+        cfg, res = self.cfg, self.cm.resolution
+        self._patch_k = max(1, int(round(cfg.patch_res / res)))  # fine cells per patch cell side
+        half = (cfg.patch_cells - 1) / 2.0
+        off = (np.arange(cfg.patch_cells) - half) * cfg.patch_res
+        ox, oy = np.meshgrid(off, off)  # row-major: row = y offset (lowest first), col = x offset
+        self._patch_off = np.stack([ox.ravel(), oy.ravel()], axis=1)  # [M, 2] patch cell centres
+        self._pad = int(math.ceil((half + 1) * cfg.patch_res / res)) + self._patch_k + 1
+        b = np.pad(self.cm.blocked.astype(np.float64), self._pad, constant_values=1.0)
+        sat = np.zeros((b.shape[0] + 1, b.shape[1] + 1))
+        sat[1:, 1:] = b.cumsum(0).cumsum(1)
+        self._sat = sat
+
+    def patch(self, p: np.ndarray) -> np.ndarray:
+        """[N, patch_cells**2]: share of blocked (inflated) cells in each patch cell around p."""
+        g, k = self.cm.grid, self._patch_k
+        lo = p[:, None, :] + self._patch_off[None] - 0.5 * k * self.cm.resolution  # lower-left corners
+        c0 = np.floor((lo[..., 0] - g.origin[0]) * self._inv_res + 0.5).astype(np.intp) + self._pad
+        r0 = np.floor((lo[..., 1] - g.origin[1]) * self._inv_res + 0.5).astype(np.intp) + self._pad
+        hmax, wmax = self._sat.shape[0] - 1 - k, self._sat.shape[1] - 1 - k
+        c0 = np.minimum(np.maximum(c0, 0), wmax)  # far outside the map: the padding's corner (blocked)
+        r0 = np.minimum(np.maximum(r0, 0), hmax)
+        s = self._sat
+        tot = s[r0 + k, c0 + k] - s[r0, c0 + k] - s[r0 + k, c0] + s[r0, c0]
+        return tot / (k * k)
+
     def observe(self, p: np.ndarray, g: np.ndarray, fields: np.ndarray) -> np.ndarray:
-        """Observations [N, obs_dim] for points p [N, 2], targets g [N, 2] and their fields [N, H, W].
+        """Observations [N, obs_dim] for points p [N, 2], targets g [N, 2] and their fields [N, H, W]
+        (state "paper" ignores the fields).
 
         Written for speed (planning calls it once per exploration point): one cell lookup for p,
         no np.clip, one output array filled in place.
         """
         cfg = self.cfg
+        if cfg.state == "paper":
+            return self._observe_paper(p, g)
         n, k = len(p), cfg.n_rays
         idx = np.arange(n)
         rel = g - p
@@ -159,6 +215,19 @@ class PlanningMap:
         if cfg.absolute_position:
             out[:, 4 + 2 * k:6 + 2 * k] = (p - self.centre) / self.half
             out[:, 6 + 2 * k:8 + 2 * k] = (g - self.centre) / self.half
+        return out
+
+    def _observe_paper(self, p: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """The paper's state: point and target (relative and absolute) and the occupancy patch."""
+        cfg = self.cfg
+        rel = g - p
+        dist = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2)
+        out = np.empty((len(p), cfg.obs_dim), np.float32)
+        out[:, 0:2] = np.minimum(np.maximum(rel / cfg.rel_scale, -1.0), 1.0)
+        out[:, 2] = np.minimum(dist / cfg.dist_scale, 1.0)
+        out[:, 3:5] = np.minimum(np.maximum((p - self.centre) / self.half, -1.0), 1.0)
+        out[:, 5:7] = np.minimum(np.maximum((g - self.centre) / self.half, -1.0), 1.0)
+        out[:, 7:] = self.patch(p)
         return out
 
     def displacement(self, a: np.ndarray) -> np.ndarray:

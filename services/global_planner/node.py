@@ -183,9 +183,9 @@ class PlannerNode:
 
     def _publish(self, goal: Goal, res: PlanResult, stamp: float) -> None:
         self.path_pub.put(Path(stamp=float(stamp), goal_id=goal.goal_id, planner=res.planner, status=res.status,
-                               points=np.asarray(res.points, np.float32).reshape(-1, 2)))
-        self.log.info("goal %s: %s, %d points, %.2f m, %.1f ms %s", goal.goal_id, res.status, len(res.points),
-                      res.length, res.plan_ms, res.detail)
+                               points=np.asarray(res.points, np.float32).reshape(-1, 2), stage=res.stage))
+        self.log.info("goal %s: %s (%s), %d points, %.2f m, %.1f ms %s", goal.goal_id, res.status, res.stage or "-",
+                      len(res.points), res.length, res.plan_ms, res.detail)
         if res.status == "no_path":
             self._status(goal, "failed", 0, res.detail or "no path")
 

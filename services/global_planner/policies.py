@@ -1,4 +1,6 @@
-"""Learned exploration-point policies behind one small interface (SAC, DDPG, DQN).
+"""Exploration-point policies behind one small interface: the learned SAC, DDPG and DQN, and the
+network-free :class:`DescentPolicy` (greedy on the distance-field features, the baseline that says
+how much of the planning the field itself does).
 
 A policy maps planning-env observations [N, obs_dim] to normalised displacements [N, 2] in
 [-1, 1] (the env scales them by max_step). Weights are safetensors whose metadata carries the
@@ -8,12 +10,13 @@ planning env's config, so the run-time features are exactly the ones the policy 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from services.global_planner.env import PlanEnvConfig
+from services.global_planner.env import PlanEnvConfig, directions
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DQN_DIRECTIONS = 8
@@ -132,21 +135,77 @@ class DqnPolicy:
         return self.table[idx]
 
 
+@dataclass(frozen=True)
+class DescentConfig:
+    temperature: float = 0.1     # sampled rollouts (the retries): softmax over progress / temperature
+    tie_break: float = 1e-3      # equal progress (the features clip at 1): the direction nearest the target's
+    seed: int = 0
+
+
+class DescentPolicy:
+    """No network: a full ``max_step`` step along the one of the ``n_rays`` directions whose probe
+    makes the most progress down the shortest-path distance, read from the observation's own
+    progress features (PlanningMap.observe), so it sees exactly what the SAC policy sees of the
+    field. Descending the cost-to-go is a shortest-path planner in itself; this is the baseline
+    that measures what the network adds to it."""
+
+    algo = "descent"
+
+    def __init__(self, env_cfg: PlanEnvConfig = PlanEnvConfig(), cfg: DescentConfig = DescentConfig()) -> None:
+        if env_cfg.state != "field":
+            raise ValueError("descent needs the distance-field state (PlanEnvConfig.state='field')")
+        self.env_cfg, self.cfg = env_cfg, cfg
+        self.dirs = directions(env_cfg.n_rays).astype(np.float32)
+        self.rng = np.random.default_rng(cfg.seed)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        k = self.env_cfg.n_rays
+        prog = np.asarray(obs, np.float64)[:, 4 + k:4 + 2 * k]
+        rel = np.asarray(obs, np.float64)[:, 0:2]
+        toward = (rel @ self.dirs.T.astype(np.float64)) / np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-9)
+        score = prog + self.cfg.tie_break * toward
+        if deterministic:
+            i = score.argmax(axis=1)
+        else:
+            z = (score - score.max(axis=1, keepdims=True)) / self.cfg.temperature
+            pr = np.exp(z)
+            pr /= pr.sum(axis=1, keepdims=True)
+            u = self.rng.random((len(pr), 1))
+            i = np.minimum((pr.cumsum(axis=1) < u).sum(axis=1), k - 1)
+        return self.dirs[i]
+
+
+# the weights file each learned planner name loads, and the state its weights must have been
+# trained with: "sac" and "sac-policy" share sac.safetensors; "sac-paper" has its own
+WEIGHT_FILES = {"sac": "sac", "sac-paper": "sac_paper", "ddpg": "ddpg", "dqn": "dqn"}
+STATE_OF = {"sac": "field", "sac-paper": "paper", "ddpg": "field", "dqn": "field"}
+
+
 def default_weights(algo: str) -> Path:
-    return WEIGHTS_DIR / f"{algo}.safetensors"
+    return WEIGHTS_DIR / f"{WEIGHT_FILES.get(algo, algo)}.safetensors"
+
+
+def base_algo(algo: str) -> str:
+    """The RL algorithm behind a learned planner's weights ("sac-paper" is SAC)."""
+    return "sac" if algo == "sac-paper" else algo
 
 
 def load_policy(algo: str, weights: str | Path | None = None) -> PlanPolicy:
-    """Load a trained policy; raises ValueError (one line, naming the file) if it cannot."""
+    """Load a trained policy ("sac", "sac-paper", "ddpg", "dqn"); raises ValueError (one line,
+    naming the file) if it cannot, or if the file was trained with the other state."""
     from common.rl.io import load_weights
 
     path = Path(weights) if weights else default_weights(algo)
     tensors, meta = load_weights(path)
-    found = meta.get("algo")
-    if found != algo:
-        raise ValueError(f"{path}: holds {found!r} weights, not {algo!r}")
+    found, base = meta.get("algo"), base_algo(algo)
+    if found != base:
+        raise ValueError(f"{path}: holds {found!r} weights, not {base!r}")
     env_cfg = env_config_from_meta(meta)
-    policy = _build(algo, tensors, meta, env_cfg, path)
+    want = STATE_OF.get(algo, "field")
+    if env_cfg.state != want:
+        other = "sac-paper" if env_cfg.state == "paper" else "sac"
+        raise ValueError(f"{path}: trained with the {env_cfg.state!r} state, which is planner {other!r}, not {algo!r}")
+    policy = _build(base, tensors, meta, env_cfg, path)
     policy.costmap = meta.get("costmap")  # the inflation it was trained with (None: not recorded)
     return policy
 

@@ -31,7 +31,7 @@ import numpy as np
 from common.grid import CostMap, GridMap
 from common.messages import LaserScan, OccupancyGrid, Odometry, Path
 from services.local_controller.core import CommandTally
-from services.stack.metrics import Episode, EpisodeResult
+from services.stack.metrics import Episode, EpisodeResult, plan_stage
 
 DIRECT = "direct"
 
@@ -45,9 +45,9 @@ class Trace:
     movers: list[list[tuple[float, float]]] = field(default_factory=list)
 
 
-def path_message(goal_id: str, planner: str, status: str, points: np.ndarray, stamp: float) -> Path:
+def path_message(goal_id: str, planner: str, status: str, points: np.ndarray, stamp: float, stage: str = "") -> Path:
     return Path(stamp=stamp, goal_id=goal_id, planner=planner, status=status,
-                points=np.asarray(points, np.float32).reshape(-1, 2))
+                points=np.asarray(points, np.float32).reshape(-1, 2), stage=stage)
 
 
 class DirectPlanner:
@@ -127,6 +127,7 @@ class NavStack:
         self.shortest = ShortestPaths(self.grid_msg)
         self.follower = WaypointFollower(make_controller(controller, controller_weights))
         self.tally = CommandTally()  # the current episode's executed commands by source
+        self.stages: list[str] = []
 
     def close(self) -> None:
         self.core.close()
@@ -146,12 +147,14 @@ class NavStack:
         t0 = time.perf_counter()
         res = self.planner.plan((float(start[0]), float(start[1])), (float(goal[0]), float(goal[1])), now)
         ms = (time.perf_counter() - t0) * 1e3
-        return path_message(goal_id, res.planner, res.status, res.points, now), ms
+        self.stages.append(plan_stage(res.status, res.stage))  # the episode's stage shares
+        return path_message(goal_id, res.planner, res.status, res.points, now, res.stage), ms
 
     def run_episode(self, ep: Episode, time_limit: float, trace: Trace | None = None,
                     on_step: Callable[[Odometry], None] | None = None) -> EpisodeResult:
         goal_id = uuid.UUID(int=ep.seed & ((1 << 128) - 1)).hex[:8]
         self.tally = CommandTally()
+        self.stages: list[str] = []  # per plan: the planner stage that produced it
         odom, scan = self._latest(self.sim.reset(seed=ep.seed, start=ep.start, goal=ep.goal))
         assert odom is not None and scan is not None
         self.planner.clear_obstacles()  # as the planner node does when sim time goes back
@@ -224,4 +227,5 @@ class NavStack:
                              replans=replans, min_clearance=min_clear,
                              plan_ms=float(np.mean(plan_times)) if plan_times else 0.0,
                              seed=ep.seed, start=tuple(ep.start), goal=tuple(ep.goal),  # type: ignore[arg-type]
-                             commands=t.commands, pid_share=t.pid_share, override_share=t.override_share)
+                             commands=t.commands, pid_share=t.pid_share, override_share=t.override_share,
+                             plan_stages=tuple(self.stages))

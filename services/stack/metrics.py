@@ -136,6 +136,7 @@ class EpisodeResult:
     commands: int = 0                      # commands executed in the episode
     pid_share: float | None = None         # of those, the fraction from the PID (None: no command)
     override_share: float | None = None    # ... and the fraction the follower changed
+    plan_stages: tuple[str, ...] = ()      # per plan (the first and each replan): plan_stage()
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -163,6 +164,19 @@ def pooled_share(results: list[EpisodeResult], attr: str) -> float | None:
     return sum(s * c for s, c in known) / total if total else None
 
 
+def plan_stage(status: str, stage: str) -> str:
+    """What an episode records of a plan: the planner stage that produced it (Path.stage: policy,
+    skip, retry, fallback, astar), "no_path" when none did, "none" when the planner does not say
+    (``direct``, a v1 Path)."""
+    return "no_path" if status == "no_path" else (stage or "none")
+
+
+def stage_shares(results: list[EpisodeResult]) -> dict[str, float]:
+    """The fraction of all plans (first plans and replans, pooled) per stage; {} if none recorded."""
+    stages = [s for r in results for s in r.plan_stages]
+    return {k: stages.count(k) / len(stages) for k in sorted(set(stages))} if stages else {}
+
+
 def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
     n = len(results)
     if n == 0:
@@ -182,4 +196,5 @@ def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
         "mean_plan_ms": _mean([r.plan_ms for r in results]),
         "pid_share": pooled_share(results, "pid_share"),
         "override_share": pooled_share(results, "override_share"),
+        "stage_shares": stage_shares(results),
     }

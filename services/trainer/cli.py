@@ -110,7 +110,7 @@ def register(app: typer.Typer) -> None:
 
     @train.command("global")
     def global_(
-        algo: Annotated[str, typer.Option(help="sac, ddpg or dqn")] = "sac",
+        algo: Annotated[str, typer.Option(help="sac, sac-paper (the paper's state, no distance field), ddpg or dqn")] = "sac",
         steps: Annotated[int, typer.Option()] = 100_000,
         seed: Annotated[int, typer.Option()] = 0,
         out: Annotated[Path, typer.Option()] = Path("runs/global"),
@@ -122,6 +122,10 @@ def register(app: typer.Typer) -> None:
             if e.name and e.name.startswith("services.trainer.global_train"):
                 fail("global training is not available in this build (services/trainer/global_train.py)")
             raise
+        if algo not in global_train.ALGOS:
+            fail(f"--algo must be one of {', '.join(global_train.ALGOS)}, got {algo!r}")
+        if steps <= 0:
+            fail("--steps must be positive")
         global_train.train(algo=algo, steps=steps, seed=seed, out=out)
 
     @train.command("eval")
@@ -213,6 +217,49 @@ def register(app: typer.Typer) -> None:
         print(str(ship(run, name, command, rows)))
 
     app.add_typer(train, name="train")
+    _register_plan_figures(app)
+
+
+def _register_plan_figures(app: typer.Typer) -> None:
+    """`agv plan-figures` (a top-level command: it evaluates and plots training runs, so it lives
+    with training, not in the planner's CLI)."""
+
+    @app.command("plan-figures")
+    def plan_figures(
+        runs: Annotated[list[Path], typer.Argument(help="run folders of agv train global (log.jsonl, weights)")],
+        out: Annotated[Path, typer.Option(help="folder for the PNGs and the table")] = Path("runs/global_figures"),
+        baselines: Annotated[str, typer.Option(
+            help="network-free planners to add, comma separated ('' = none)")] = "descent,astar",
+        worlds: Annotated[str, typer.Option(help="evaluation worlds, comma separated (the first is the trained one)")]
+            = "map8x4,arena,warehouse,maze",
+        targets: Annotated[int, typer.Option(help="random reachable targets per world, from its start")] = 500,
+        reevaluate: Annotated[bool, typer.Option("--reevaluate", help="evaluate again what eval.json already has")] = False,
+    ) -> None:
+        """Figure 7 (the policy alone and as run, per algorithm), Figure 8 (reward and loss) and the planner table (per world: own-path success over seeds, mean and range, and stage shares)."""
+        for r in runs:
+            if not (r / "log.jsonl").is_file():
+                fail(f"{r}: no log.jsonl (not a run folder of agv train global)")
+        names = tuple(b for b in (x.strip() for x in baselines.split(",")) if b)
+        for b in names:
+            if b not in ("descent", "astar"):
+                fail(f"--baselines takes descent and astar (planners without weights), got {b!r}")
+        ws = tuple(w for w in (x.strip() for x in worlds.split(",")) if w)
+        if not ws:
+            fail("--worlds is empty")
+        for w in ws:
+            _check_world(w)
+        if targets <= 0:
+            fail("--targets must be positive")
+        from services.trainer.global_train import plan_figures as run
+
+        try:
+            paths = run(runs, out, names, ws, targets, reevaluate)
+        except (ValueError, KeyError, json.JSONDecodeError) as e:
+            fail(f"cannot evaluate or plot {', '.join(map(str, runs))}: {e}")
+        for p in paths:
+            typer.echo(str(p))
+
+
 
 
 def _check_world(world: str) -> None:

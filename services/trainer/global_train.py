@@ -1,4 +1,5 @@
-"""Training of the global planner: SAC (the paper's), DDPG and DQN, all A*-guided.
+"""Training of the global planner: SAC (the paper's), SAC with the paper's state (``sac-paper``),
+DDPG and DQN, all A*-guided; and the evaluation behind Figure 7 and the planner table.
 
 ``train(algo, steps, seed, out)`` is what ``agv train global`` calls. The split is the local
 controller's: a :class:`PlanActor` (the planner's vectorised planning env plus a policy and the A*
@@ -12,8 +13,9 @@ episode's action is replaced by the A* step (see ``PlanningMap.guide``); both ki
 enter the replay.
 
 The run folder gets ``log.jsonl`` (config, progress, eval records), ``<algo>.safetensors`` (the
-weights, with the planning env's config in the metadata), ``eval.json`` (per-target outcomes on
-the training map, for Figure 7) and the PNGs made by :func:`plot_runs` (Figures 7 and 8).
+weights, with the planning env's config in the metadata), ``eval.json`` (per-target outcomes of the
+planner as run and of the policy alone, on the training map and unseen worlds: :func:`evaluate_run`)
+and the PNGs made by :func:`plot_runs` (Figures 7 and 8, and the planner table).
 """
 
 from __future__ import annotations
@@ -32,32 +34,19 @@ import numpy as np
 from common.grid import CostMap, GridMap
 from common.messages import EpisodeSummary, ExperienceBatch
 from services.global_planner.env import PlanEnvConfig, PlanningMap, VecPlanEnv
-from services.global_planner.policies import DdpgPolicy, DqnPolicy, SacPolicy, dqn_actions
+from services.global_planner.policies import DdpgPolicy, DqnPolicy, SacPolicy, base_algo, dqn_actions
+from services.sim.worldgrid import world_grid  # noqa: F401  (re-exported: bench/planner.py, tests)
 from services.trainer.plot import group_by_algo, pooled
 
-ALGOS = ("sac", "ddpg", "dqn")
+# what `agv train global --algo` takes: the learned planners of the registry that have weights
+ALGOS = ("sac", "sac-paper", "ddpg", "dqn")
+# the evaluation worlds: map8x4 is trained on; the others are never seen in training or selection
+EVAL_WORLDS = ("map8x4", "arena", "warehouse", "maze")
 
 
-def world_grid(world: str | Path, resolution: float = 0.05) -> tuple[GridMap, tuple[float, float]]:
-    """(occupancy grid, start point) of a shipped world / world TOML, or of a map_server YAML.
-
-    The trainer composes services (DESIGN.md section 1), so this is where the sim's rasteriser
-    meets the planner's grid. Raises ValueError naming the world if it cannot be read.
-    """
-    p = Path(str(world))
-    if p.suffix in (".yaml", ".yml"):
-        from common.grid import load_map_server
-
-        return load_map_server(p), (0.0, 0.0)
-    from services.sim.world import load_world, rasterize
-
-    try:
-        w = load_world(world)
-    except Exception as e:  # WorldError and file errors: one line
-        raise ValueError(str(e)) from None
-    g = rasterize(w, resolution)
-    start = (float(w.start[0]), float(w.start[1])) if getattr(w, "start", None) is not None else (0.0, 0.0)
-    return GridMap(g.data, g.resolution, (g.origin_x, g.origin_y)), start
+def env_config_for(algo: str) -> PlanEnvConfig:
+    """The planning env (its state) an algorithm trains with: sac-paper sees the paper's state."""
+    return PlanEnvConfig(state="paper") if algo == "sac-paper" else PlanEnvConfig()
 
 
 @dataclass(frozen=True)
@@ -76,7 +65,7 @@ class GlobalTrainConfig:
     guide_decay: float = 0.5     # fraction of the run over which it decays to 0
     log_every: int = 2000
     eval_targets: int = 500
-    eval_worlds: tuple[str, ...] = ("arena", "warehouse", "open8x8")  # not trained on
+    eval_worlds: tuple[str, ...] = ("arena", "warehouse", "maze")  # not trained on
     # SAC only. With Table 2's fixed alpha = 0.2 the entropy bonus (up to ~0.28 a point) rivals
     # the per-point reward (at most 0.8), so after ~40k steps the policy learned to dither until
     # the point limit (success fell from 95% to 65%); tuning alpha toward -act_dim keeps it at 99%.
@@ -86,6 +75,7 @@ class GlobalTrainConfig:
 
 
 def make_agent(algo: str, obs_dim: int, cfg: GlobalTrainConfig) -> Any:
+    algo = base_algo(algo)
     if algo == "sac":
         from common.rl.sac import SAC, SACConfig
 
@@ -107,14 +97,14 @@ def make_agent(algo: str, obs_dim: int, cfg: GlobalTrainConfig) -> Any:
 
 def as_policy(algo: str, agent: Any, env_cfg: PlanEnvConfig, frozen: bool = True):
     """The agent as a planning policy; ``frozen``: a numpy copy of its current weights (fast)."""
-    return {"sac": SacPolicy, "ddpg": DdpgPolicy, "dqn": DqnPolicy}[algo](agent, env_cfg, frozen=frozen)
+    return {"sac": SacPolicy, "ddpg": DdpgPolicy, "dqn": DqnPolicy}[base_algo(algo)](agent, env_cfg, frozen=frozen)
 
 
 class PlanActor:
     """Vectorised planning env + policy + A* guide -> ExperienceBatch / EpisodeSummary messages."""
 
     def __init__(self, env: VecPlanEnv, algo: str, agent: Any, name: str = "g0") -> None:
-        self.env, self.algo, self.agent, self.name = env, algo, agent, name
+        self.env, self.algo, self.agent, self.name = env, base_algo(algo), agent, name
         self.rng = np.random.default_rng(env.rng.integers(1 << 31))
         self.obs = env.reset()
         self.seq = 0
@@ -174,46 +164,131 @@ def eval_targets(cm: CostMap, start, n: int, seed: int) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
-def evaluate(planner, grid: GridMap, start, n: int = 500, seed: int = 12345, progress: bool = False) -> dict[str, Any]:
-    """Success (status "ok" = no fallback) of a planner over n random reachable targets, and the
-    mean ratio of its path length to A*'s (line-of-sight-thinned) path on the same targets."""
-    from services.global_planner.core import AStarPlanner, PlannerConfig, PlanningContext
+_ASTAR_CACHE: dict[tuple, list[float]] = {}
+
+
+def _astar_lengths(ctx, cfg, world: str, start: np.ndarray, targets: np.ndarray) -> list[float]:
+    """A*'s (line-of-sight-thinned) path length to each target: the reference of "length / A*",
+    computed once per world and target set in a process (every planner is compared on the same)."""
+    from services.global_planner.core import AStarPlanner
+
+    key = (world, cfg.robot_radius, cfg.margin, *start.tolist(), targets.tobytes()) if world else None
+    if key is None or key not in _ASTAR_CACHE:
+        astar = AStarPlanner(cfg)
+        lengths = [astar.plan(ctx, start, g).length for g in targets]
+        if key is None:
+            return lengths
+        _ASTAR_CACHE[key] = lengths
+    return _ASTAR_CACHE[key]
+
+
+def evaluate(planner, grid: GridMap, start, n: int = 500, seed: int = 12345, progress: bool = False,
+             world: str = "") -> dict[str, Any]:
+    """A planner as configured over n random reachable targets from ``start`` (the model card's
+    evaluation). Per target: status, stage, length, A*'s length, whether the start sees it, and
+    whether the path is collision-free. ``success_rate`` = status "ok" (the planner's own path:
+    skip, policy or retry, never the A* fallback); ``stage_shares`` = the share of targets each
+    stage produced (no_path counted apart); ``valid_rate`` = a collision-free path of any stage."""
+    from services.global_planner.core import PlannerConfig, PlanningContext, segments_valid
 
     cfg = getattr(planner, "cfg", PlannerConfig())
     ctx = PlanningContext.from_grid(grid, cfg)
-    astar = AStarPlanner(cfg)
     targets = eval_targets(ctx.cm, start, n, seed)
     start = np.asarray(start, np.float64)
+    ref = _astar_lengths(ctx, cfg, world, start, targets)
     rows, ratios, times, nontrivial_ok, nontrivial = [], [], [], 0, 0
-    for g in targets:
+    for g, ref_len in zip(targets, ref, strict=True):
         res = planner.plan(ctx, start, g)
-        ref = astar.plan(ctx, start, g)
         ok = res.status == "ok"
+        valid = res.status != "no_path" and segments_valid(ctx, res.points.astype(np.float64))
         trivial = ctx.cm.line_of_sight(start, g)
         if not trivial:
             nontrivial += 1
             nontrivial_ok += ok
-        if ok and ref.status == "ok" and ref.length > 1e-6:
-            ratios.append(res.length / ref.length)
+        if ok and math.isfinite(ref_len) and ref_len > 1e-6:
+            ratios.append(res.length / ref_len)
         times.append(res.plan_ms)
         rows.append({"goal": [round(float(g[0]), 3), round(float(g[1]), 3)], "status": res.status,
-                     "length": res.length if math.isfinite(res.length) else None, "astar_length": ref.length,
-                     "line_of_sight": bool(trivial)})
-    # with the fallback on, every reachable target must get a collision-free path
-    from services.global_planner.core import PolicyPlanner, segments_valid
-
-    fb = PolicyPlanner(planner.policy, dataclasses.replace(cfg, fallback=True), planner.name) \
-        if isinstance(planner, PolicyPlanner) else planner
-    valid = 0
-    for g, row in zip(targets, rows, strict=True):
-        res = fb.plan(ctx, start, g) if row["status"] != "ok" else None
-        if res is None or (res.status in ("ok", "fallback") and segments_valid(ctx, res.points.astype(np.float64))):
-            valid += 1
-    return {"targets": len(targets), "success_rate": float(np.mean([r["status"] == "ok" for r in rows])),
-            "with_fallback_valid_rate": valid / max(1, len(targets)),
+                     "stage": "no_path" if res.status == "no_path" else res.stage,
+                     "length": res.length if math.isfinite(res.length) else None, "astar_length": ref_len,
+                     "line_of_sight": bool(trivial), "valid": bool(valid)})
+    return {"planner": getattr(planner, "name", "?"), "targets": len(targets),
+            "success_rate": float(np.mean([r["status"] == "ok" for r in rows])),
+            "stage_shares": stage_shares([r["stage"] for r in rows]),
+            "valid_rate": float(np.mean([r["valid"] for r in rows])),
             "success_rate_non_line_of_sight": nontrivial_ok / max(1, nontrivial), "non_line_of_sight_targets": nontrivial,
             "mean_length_ratio": float(np.mean(ratios)) if ratios else None,
             "median_plan_ms": float(np.median(times)), "results": rows}
+
+
+def stage_shares(stages: list[str]) -> dict[str, float]:
+    """The share of plans each stage produced ("no_path": none did), in the order of STAGES."""
+    from services.global_planner.core import STAGES
+
+    n = max(1, len(stages))
+    keys = [k for k in (*STAGES, "no_path") if k in stages] + sorted(set(stages) - {*STAGES, "no_path"})
+    return {k: round(stages.count(k) / n, 4) for k in keys}
+
+
+def run_planners(algo: str, policy) -> dict[str, Any]:
+    """The two ways a learned policy (or descent) is evaluated: ``""`` the planner as run (the
+    registry's post-processing, fallback on, so the stages show where the path came from) and
+    ``":policy_alone"`` (core.policy_alone: the policy's own points; for sac this is sac-policy)."""
+    from services.global_planner.core import PlannerConfig, PolicyPlanner, policy_alone
+
+    return {"": PolicyPlanner(policy, PlannerConfig(), algo),
+            ":policy_alone": PolicyPlanner(policy, policy_alone(PlannerConfig()), algo)}
+
+
+def evaluate_run(run: str | Path, worlds: tuple[str, ...] = EVAL_WORLDS, targets: int = 500,
+                 weights: str | Path | None = None, only_missing: bool = False) -> dict[str, Any]:
+    """Evaluate a run's weights (with the current planner code, identically for every algorithm)
+    on ``worlds``, as run and alone, and write its eval.json; returns {key: summary} where key is
+    "<world>" or "<world>:policy_alone". ``only_missing``: keep the evaluations eval.json already
+    has for these worlds and target count."""
+    from services.global_planner.policies import load_policy
+
+    run = Path(run)
+    rec = read_run(run)
+    algo = rec["algo"]
+    old = (rec["eval"] or {}).get("evals", {}) if only_missing else {}
+    policy = load_policy(algo, weights or run / f"{algo}.safetensors")
+    evals = dict(old)
+    for w in worlds:
+        g_w, s_w = world_grid(w)
+        for suffix, planner in run_planners(algo, policy).items():
+            key = w + suffix
+            if key in old and old[key].get("targets") == targets and "stage_shares" in old[key]:
+                continue
+            evals[key] = evaluate(planner, g_w, s_w, targets, seed=12345, world=w)
+    _, start = world_grid(rec["world"])
+    (run / "eval.json").write_text(json.dumps({"algo": algo, "start": list(start), "evals": evals}))
+    return {k: {kk: vv for kk, vv in v.items() if kk != "results"} for k, v in evals.items()}
+
+
+def reevaluate(run: str | Path, worlds: tuple[str, ...] = ("map8x4",), targets: int = 500,
+               weights: str | Path | None = None) -> dict[str, Any]:
+    """:func:`evaluate_run` (kept under its old name for the model card's older commands)."""
+    return evaluate_run(run, worlds, targets, weights)
+
+
+def evaluate_baseline(name: str, worlds: tuple[str, ...] = EVAL_WORLDS, targets: int = 500) -> dict[str, Any]:
+    """A planner without weights (descent, astar) on the same targets: {"algo", "evals"} as in a
+    run's eval.json (descent also alone, its greedy rollout without post-processing)."""
+    from services.global_planner.core import PlannerConfig, make_planner
+
+    evals = {}
+    for w in worlds:
+        g_w, s_w = world_grid(w)
+        if name == "descent":
+            from services.global_planner.policies import DescentPolicy
+
+            planners = run_planners("descent", DescentPolicy())
+        else:
+            planners = {"": make_planner(name, None, PlannerConfig())}
+        for suffix, planner in planners.items():
+            evals[w + suffix] = evaluate(planner, g_w, s_w, targets, seed=12345, world=w)
+    return {"algo": name, "evals": evals}
 
 
 def quick_success(planner, ctx, starts: np.ndarray, targets: np.ndarray) -> float:
@@ -240,12 +315,13 @@ def train(algo: str = "sac", steps: int = 60_000, seed: int = 0, out: str | Path
     torch.set_num_threads(1)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env_cfg = PlanEnvConfig()
+    env_cfg = env_config_for(algo)
     grid, start = world_grid(cfg.world)
     pmap = PlanningMap(CostMap(grid, PlannerConfig().robot_radius, PlannerConfig().margin), env_cfg)
     env = VecPlanEnv(pmap, cfg.n_envs, start, seed=cfg.seed)
     agent = make_agent(algo, env_cfg.obs_dim, cfg)
     act_dim = 1 if algo == "dqn" else 2
+    extra_meta = {"planner": algo} if algo != base_algo(algo) else {}
     learner = Learner(agent, env_cfg.obs_dim, act_dim,
                       LearnerConfig(buffer_size=min(cfg.buffer_size, cfg.steps), batch_size=cfg.batch_size,
                                     warmup=cfg.warmup, utd=cfg.utd), seed=cfg.seed)
@@ -307,55 +383,24 @@ def train(algo: str = "sac", steps: int = 60_000, seed: int = 0, out: str | Path
     pc = PlannerConfig()
     extra = {"env": dataclasses.asdict(env_cfg), "costmap": {"robot_radius": pc.robot_radius, "margin": pc.margin},
              "trained": {"world": cfg.world, "steps": cfg.steps, "seed": cfg.seed,
-                                                              "wall_s": round(wall, 1), "selected_step": best[1]}}
-    if algo == "sac":
+                         "wall_s": round(wall, 1), "selected_step": best[1]}, **extra_meta}
+    if base_algo(algo) == "sac":
         agent.save(weights, actor_only=True, extra=extra)
     else:
         agent.save(weights, extra=extra)
-    planner = PolicyPlanner(as_policy(algo, agent, env_cfg), PlannerConfig(fallback=False), algo)
     summary: dict[str, Any] = {"algo": algo, "world": cfg.world, "steps": cfg.steps, "seed": cfg.seed,
                                "wall_s": round(wall, 1), "weights": str(weights), "selected_step": best[1]}
-    evals = {}
-    for w in (cfg.world, *cfg.eval_worlds):
-        g_w, s_w = world_grid(w)
-        ev = evaluate(planner, g_w, s_w, cfg.eval_targets, seed=12345)
-        evals[w] = ev
-        rec = {k: v for k, v in ev.items() if k != "results"}
-        emit({"type": "eval", "world": w, "step": done_steps, **rec})
-        summary[w] = rec
-    (out / "eval.json").write_text(json.dumps({"algo": algo, "start": list(start), "evals": evals}))
+    log.close()
+    # the planner as run and the policy alone, from the saved file (what `agv planner` would load)
+    evals = evaluate_run(out, (cfg.world, *cfg.eval_worlds), cfg.eval_targets)
+    log = (out / "log.jsonl").open("a")
+    for key, rec in evals.items():
+        w, _, mode = key.partition(":")
+        emit({"type": "eval", "world": w, "mode": mode or "planner", "step": done_steps, **rec})
+        summary[key] = rec
     log.close()
     summary["figures"] = [str(p) for p in plot_runs([out], out)]  # this run alone; agv plan-figures compares runs
     _print_table(summary, [cfg.world, *cfg.eval_worlds])
-    return summary
-
-
-def reevaluate(run: str | Path, worlds: tuple[str, ...] = ("map8x4",), targets: int = 500,
-               weights: str | Path | None = None) -> dict[str, Any]:
-    """Evaluate a run's weights again (e.g. with the current planner code, identically for every
-    algorithm) and rewrite its eval.json; returns {world: summary}."""
-    from services.global_planner.core import PlannerConfig, PolicyPlanner
-    from services.global_planner.policies import load_policy
-
-    run = Path(run)
-    rec = read_run(run)
-    algo = rec["algo"]
-    policy = load_policy(algo, weights or run / f"{algo}.safetensors")
-    planner = PolicyPlanner(policy, PlannerConfig(fallback=False), algo)
-    # the policy alone, as in the paper: one deterministic rollout, no early connection to a
-    # visible goal, no stall cut-off (the post-pass still drops points in line of sight)
-    alone = PolicyPlanner(policy, PlannerConfig(fallback=False, tries=1, connect_visible=False, stall_steps=0), algo)
-    evals, summary = {}, {}
-    for w in worlds:
-        g_w, s_w = world_grid(w)
-        evals[w] = evaluate(planner, g_w, s_w, targets, seed=12345)
-        summary[w] = {k: v for k, v in evals[w].items() if k != "results"}
-    g_w, s_w = world_grid(rec["world"])
-    key = f"{rec['world']}:policy_alone"
-    evals[key] = evaluate(alone, g_w, s_w, targets, seed=12345)
-    summary[key] = {k: v for k, v in evals[key].items() if k != "results"}
-    start = s_w
-    (run / "eval.json").write_text(json.dumps({"algo": algo, "start": list(start), "evals": evals}))
     return summary
 
 
@@ -395,14 +440,19 @@ def _print_table(summary: dict[str, Any], worlds: list[str]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"global planner {summary['algo']}: evaluation without fallback")
-    for col in ("world", "targets", "success", "success (not in LOS)", "length / A*", "median plan ms"):
+    t = Table(title=f"global planner {summary['algo']}: own path (no A* fallback) and stage shares")
+    for col in ("world", "mode", "targets", "success", "success (not in LOS)", "length / A*", "stages",
+                "median plan ms"):
         t.add_column(col)
     for w in worlds:
-        s = summary[w]
-        ratio = s["mean_length_ratio"]
-        t.add_row(w, str(s["targets"]), f"{s['success_rate']:.3f}", f"{s['success_rate_non_line_of_sight']:.3f}",
-                  f"{ratio:.3f}" if ratio else "-", f"{s['median_plan_ms']:.2f}")
+        for suffix, mode in (("", "as run"), (":policy_alone", "policy alone")):
+            s = summary.get(w + suffix)
+            if s is None:
+                continue
+            ratio = s["mean_length_ratio"]
+            t.add_row(w, mode, str(s["targets"]), f"{s['success_rate']:.3f}", f"{s['success_rate_non_line_of_sight']:.3f}",
+                      f"{ratio:.3f}" if ratio else "-", " ".join(f"{k} {v:.2f}" for k, v in s["stage_shares"].items()),
+                      f"{s['median_plan_ms']:.2f}")
     Console(stderr=True).print(t)
 
 
@@ -415,9 +465,14 @@ def read_run(run: Path) -> dict[str, Any]:
             "progress": [r for r in recs if r["type"] == "progress"], "eval": ev}
 
 
+def _ok_share(res: list[dict[str, Any]]) -> float:
+    return sum(r["status"] == "ok" for r in res) / max(1, len(res))
+
+
 def figure7_summary(groups: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
-    """Per algorithm and evaluation row: the success of each seed's run and their mean (Figure 7's
-    comparison; one seed of RL is an anecdote, so the order is read from the mean)."""
+    """Per algorithm and evaluation key ("<world>" as run, "<world>:policy_alone"): each seed's
+    success (the planner's own path, no fallback), their mean, min and max (one seed of RL is an
+    anecdote, so the order is read from the mean and the range, never a chosen seed)."""
     out: dict[str, dict[str, Any]] = {}
     for algo, runs in groups.items():
         rows: dict[str, Any] = {}
@@ -426,14 +481,81 @@ def figure7_summary(groups: dict[str, list[dict[str, Any]]]) -> dict[str, dict[s
                 continue
             for key, ev in d["eval"]["evals"].items():
                 res = ev["results"]
-                ok = sum(r["status"] == "ok" for r in res) / max(1, len(res))
                 rows.setdefault(key, {"per_seed": [], "targets": 0})
-                rows[key]["per_seed"].append(round(ok, 4))
+                rows[key]["per_seed"].append(round(_ok_share(res), 4))
                 rows[key]["targets"] += len(res)
         for r in rows.values():
             r["mean"] = round(float(np.mean(r["per_seed"])), 4)
+            r["min"], r["max"] = min(r["per_seed"]), max(r["per_seed"])
         out[algo] = rows
     return out
+
+
+def row_name(algo: str, suffix: str) -> str:
+    """The table's name for an evaluation: the registry's name where there is one (sac alone is
+    sac-policy), else "<algo> (policy alone)"."""
+    if not suffix:
+        return algo
+    return "sac-policy" if algo == "sac" else f"{algo} (policy alone)" if algo != "descent" else "descent (rollout alone)"
+
+
+# the table's row order: the registry's names first, then the policy-alone rows of the baselines
+ROW_ORDER = ("sac", "sac-policy", "descent", "descent (rollout alone)", "sac-paper", "sac-paper (policy alone)",
+             "astar", "ddpg", "ddpg (policy alone)", "dqn", "dqn (policy alone)")
+
+
+def planner_table(groups: dict[str, list[dict[str, Any]]], worlds: tuple[str, ...]) -> list[dict[str, Any]]:
+    """One row per (planner name, world): over the seeds (runs of one algorithm; one "seed" for the
+    network-free planners) the success mean / min / max, the non-line-of-sight success, the mean
+    length / A*, the valid-path rate and the mean stage shares."""
+    rows = []
+    for algo, runs in groups.items():
+        for suffix in ("", ":policy_alone"):
+            for w in worlds:
+                evs = [d["eval"]["evals"][w + suffix] for d in runs if d["eval"] and w + suffix in d["eval"]["evals"]]
+                if not evs:
+                    continue
+                succ = [_ok_share(e["results"]) for e in evs]
+                stages = [stage_shares([r.get("stage", "") for r in e["results"]]) for e in evs]
+                keys = list(dict.fromkeys(k for st in stages for k in st))
+                ratios = [e["mean_length_ratio"] for e in evs if e.get("mean_length_ratio")]
+                rows.append({"planner": row_name(algo, suffix), "world": w, "seeds": len(evs),
+                             "targets": evs[0]["targets"], "success_mean": round(float(np.mean(succ)), 4),
+                             "success_min": round(min(succ), 4), "success_max": round(max(succ), 4),
+                             "success_per_seed": [round(x, 4) for x in succ],
+                             "success_non_los_mean": round(float(np.mean(
+                                 [e["success_rate_non_line_of_sight"] for e in evs])), 4),
+                             "valid_rate_mean": round(float(np.mean([e.get("valid_rate", float("nan")) for e in evs])), 4),
+                             "length_ratio_mean": round(float(np.mean(ratios)), 4) if ratios else None,
+                             "stage_shares_mean": {k: round(float(np.mean([st.get(k, 0.0) for st in stages])), 4)
+                                                   for k in keys},
+                             "median_plan_ms": round(float(np.median([e["median_plan_ms"] for e in evs])), 2)})
+    order = {n: i for i, n in enumerate(ROW_ORDER)}
+    return sorted(rows, key=lambda r: (worlds.index(r["world"]), order.get(r["planner"], len(order)), r["planner"]))
+
+
+def table_markdown(rows: list[dict[str, Any]], trained_on: str = "map8x4") -> str:
+    """The planner table as markdown: one table per world."""
+    from services.global_planner.core import STAGES
+
+    out = []
+    for w in dict.fromkeys(r["world"] for r in rows):
+        seen = "trained on" if w == trained_on else "unseen"
+        out += [f"### {w} ({seen}; {rows[0]['targets']} targets from the start)", "",
+                "| planner | seeds | own path: mean [min-max] | not in LOS | length / A* | "
+                + " | ".join(STAGES[:-1]) + " | no_path | median ms |",
+                "|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|---|"]
+        for r in (x for x in rows if x["world"] == w):
+            st = r["stage_shares_mean"]
+            rng = f" [{r['success_min']:.3f}-{r['success_max']:.3f}]" if r["seeds"] > 1 else ""
+            ratio = f"{r['length_ratio_mean']:.3f}" if r["length_ratio_mean"] else "-"
+            cells = " | ".join(f"{st.get(k, 0.0):.3f}" for k in (*STAGES[:-1], "no_path"))
+            if r["planner"] == "astar":
+                cells = " | ".join("-" for _ in STAGES[:-1]) + f" | {st.get('no_path', 0.0):.3f}"
+            out.append(f"| {r['planner']} | {r['seeds']} | {r['success_mean']:.3f}{rng} | {r['success_non_los_mean']:.3f} "
+                       f"| {ratio} | {cells} | {r['median_plan_ms']:.1f} |")
+        out.append("")
+    return "\n".join(out)
 
 
 def _band(ax, runs: list[dict[str, Any]], key: str, label: str) -> None:
@@ -441,11 +563,13 @@ def _band(ax, runs: list[dict[str, Any]], key: str, label: str) -> None:
     pooled(ax, [[(p["step"], p[key]) for p in d["progress"] if key in p] for d in runs], label)
 
 
-def plot_runs(runs: list[Path], out: Path) -> list[Path]:
+def plot_runs(runs: list[Path], out: Path, baselines: list[dict[str, Any]] | None = None,
+              worlds: tuple[str, ...] | None = None) -> list[Path]:
     """Figure 8 (reward and loss per algorithm over training) and Figure 7 (reached / failed
-    targets on the map per algorithm) from run folders; several runs of one algorithm are taken as
-    seeds (curves: mean and min-max band; targets: pooled). Also writes ``figure7_summary.json``.
-    Returns the PNG paths."""
+    targets on the training map per algorithm, the policy alone and as run) from run folders;
+    several runs of one algorithm are taken as seeds (curves: mean and min-max band; targets:
+    pooled). ``baselines`` (:func:`evaluate_baseline`) join Figure 7 and the table. Also writes
+    ``figure7_summary.json`` and ``planner_table.{json,md}``. Returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -474,20 +598,34 @@ def plot_runs(runs: list[Path], out: Path) -> list[Path]:
     paths = [f8]
     with_eval = {a: [d for d in g if d["eval"]] for a, g in groups.items()}
     with_eval = {a: g for a, g in with_eval.items() if g}
+    world = next((g[0]["world"] for g in with_eval.values()), "map8x4")
+    for b in baselines or []:
+        with_eval.setdefault(b["algo"], []).append({"algo": b["algo"], "world": world, "progress": [], "eval": b})
     if with_eval:
         summary = figure7_summary(with_eval)
         (out / "figure7_summary.json").write_text(json.dumps(summary, indent=1))
-        paths.append(_figure7(with_eval, summary, out, plt))
+        paths.append(_figure7({a: g for a, g in with_eval.items() if a != "astar"}, summary, out, plt))
+        keys = [k for g in with_eval.values() for d in g for k in d["eval"]["evals"]]
+        worlds = worlds or tuple(dict.fromkeys(k.partition(":")[0] for k in keys))
+        rows = planner_table(with_eval, worlds)
+        (out / "planner_table.json").write_text(json.dumps(rows, indent=1))
+        (out / "planner_table.md").write_text(table_markdown(rows, world))
+        paths += [out / "planner_table.json", out / "planner_table.md"]
     return paths
 
 
+STAGE_COLOURS = {"skip": "tab:blue", "policy": "tab:green", "retry": "tab:orange", "fallback": "tab:red",
+                 "no_path": "black"}
+
+
 def _figure7(groups: dict[str, list[dict[str, Any]]], summary: dict[str, dict[str, Any]], out: Path, plt) -> Path:
-    # row 1: the planner as run (post-pass, K tries, no fallback); row 2, when evaluated: the
-    # policy alone (one deterministic rollout), closest to the paper's Figure 7
+    # row 1 (the paper's Figure 7): the policy alone (core.policy_alone: one deterministic rollout,
+    # no skip, retries, shortcut or fallback); row 2: the planner as run, each target coloured by the
+    # stage that produced its path
     runs = [d for g in groups.values() for d in g]
-    rows = [("", "planner")] + ([(":policy_alone", "policy alone")]
-                                if all(f"{d['world']}:policy_alone" in d["eval"]["evals"] for d in runs) else [])
-    fig, axes = plt.subplots(len(rows), len(groups), figsize=(5.5 * len(groups), 3.4 * len(rows)), squeeze=False)
+    rows = ([(":policy_alone", "policy alone")] if all(f"{d['world']}:policy_alone" in d["eval"]["evals"] for d in runs)
+            else []) + [("", "as run")]
+    fig, axes = plt.subplots(len(rows), len(groups), figsize=(5.5 * len(groups), 3.6 * len(rows)), squeeze=False)
     for i, (suffix, label) in enumerate(rows):
         for ax, (algo, g) in zip(axes[i], groups.items(), strict=True):
             world = g[0]["world"]
@@ -495,20 +633,53 @@ def _figure7(groups: dict[str, list[dict[str, Any]]], summary: dict[str, dict[st
             xmin, ymin, xmax, ymax = grid.bounds
             ax.imshow(grid.data == 100, origin="lower", extent=(xmin, xmax, ymin, ymax), cmap="Greys")
             res = [r for d in g for r in d["eval"]["evals"][world + suffix]["results"]]
-            ok = np.array([r["goal"] for r in res if r["status"] == "ok"]).reshape(-1, 2)
-            bad = np.array([r["goal"] for r in res if r["status"] != "ok"]).reshape(-1, 2)
-            ax.scatter(ok[:, 0], ok[:, 1], s=6, c="tab:green", label=f"reached ({len(ok)})")
-            ax.scatter(bad[:, 0], bad[:, 1], s=10, c="tab:red", marker="x", label=f"failed ({len(bad)})")
+            if suffix:
+                ok = np.array([r["goal"] for r in res if r["status"] == "ok"]).reshape(-1, 2)
+                bad = np.array([r["goal"] for r in res if r["status"] != "ok"]).reshape(-1, 2)
+                ax.scatter(ok[:, 0], ok[:, 1], s=6, c="tab:green", label=f"reached ({len(ok)})")
+                ax.scatter(bad[:, 0], bad[:, 1], s=10, c="tab:red", marker="x", label=f"failed ({len(bad)})")
+            else:
+                for st, colour in STAGE_COLOURS.items():
+                    pts = np.array([r["goal"] for r in res if r.get("stage", r["status"]) == st]).reshape(-1, 2)
+                    if len(pts):
+                        ax.scatter(pts[:, 0], pts[:, 1], s=6 if st != "fallback" else 10, c=colour,
+                                   marker="x" if st in ("fallback", "no_path") else "o", label=f"{st} ({len(pts)})")
             ax.plot(*start, "b*", ms=12)
             row = summary[algo][world + suffix]
-            seeds = "" if len(g) == 1 else f"\n{len(g)} seeds: " + " / ".join(f"{x:.1%}" for x in row["per_seed"])
-            ax.set(title=f"{algo} ({label}): {row['mean']:.1%} of {len(res)}{seeds}")
+            seeds = "" if len(g) == 1 else (f"\n{len(g)} seeds: mean {row['mean']:.1%}, range "
+                                            f"{row['min']:.1%}-{row['max']:.1%}")
+            name = row_name(algo, suffix)
+            ax.set(title=f"{name} ({label}): own path {row['mean']:.1%} of {len(res)}{seeds}")
             ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     f7 = out / "figure7_targets.png"
     fig.savefig(f7, dpi=120)
     plt.close(fig)
     return f7
+
+
+def plan_figures(runs: list[Path], out: Path, baselines: tuple[str, ...] = ("descent", "astar"),
+                 worlds: tuple[str, ...] = EVAL_WORLDS, targets: int = 500, reevaluate: bool = False) -> list[Path]:
+    """What `agv plan-figures` does: evaluate what is missing (each run's weights on ``worlds``, as
+    run and alone; the network-free ``baselines`` on the same targets, kept in ``out``), then
+    :func:`plot_runs`."""
+    out.mkdir(parents=True, exist_ok=True)
+    for r in runs:
+        rec = read_run(Path(r))
+        have = (rec["eval"] or {}).get("evals", {})
+        need = [w + sfx for w in worlds for sfx in ("", ":policy_alone")]
+        if reevaluate or any(k not in have or have[k].get("targets") != targets or "stage_shares" not in have[k]
+                             for k in need):
+            evaluate_run(r, worlds, targets, only_missing=not reevaluate)
+    base = []
+    for name in baselines:
+        f = out / f"baseline_{name}.json"
+        cached = json.loads(f.read_text()) if f.is_file() and not reevaluate else None
+        if cached is None or cached.get("targets") != targets or any(w not in cached["evals"] for w in worlds):
+            cached = {**evaluate_baseline(name, worlds, targets), "targets": targets}
+            f.write_text(json.dumps(cached))
+        base.append(cached)
+    return plot_runs(runs, out, base, worlds)
 
 
 if __name__ == "__main__":  # python -m services.trainer.global_train RUN_DIR... OUT_DIR

@@ -99,6 +99,8 @@ def test_node_answers_a_goal_with_a_path_and_planning_status(harness):
     h.goal_pub.put(Goal(stamp=0.0, goal_id="g1", x=5.5, y=0.5))
     path = h.next_path()
     assert path.goal_id == "g1" and path.status in ("ok", "fallback") and path.planner == "sac"
+    assert path.stage in ("policy", "retry", "fallback")  # the island hides the goal: no line-of-sight skip
+    assert (path.stage == "fallback") == (path.status == "fallback")
     assert np.allclose(path.points[0], (0.5, 0.5), atol=1e-4) and np.allclose(path.points[-1], (5.5, 0.5), atol=1e-4)
     st = h.status.get(timeout=5.0)
     assert st.goal_id == "g1" and st.state == "planning"
@@ -125,6 +127,7 @@ def test_replan_marks_reported_obstacles_and_avoids_them(harness):
     h.goal_pub.put(Goal(stamp=0.0, goal_id="g1", x=5.5, y=0.5))
     first = h.next_path()
     assert first.status == "ok" and first.points[:, 1].max() < 1.1  # the short way, along the bottom
+    assert first.stage == "astar"
     # the robot has moved a little and reports the corridor blocked ahead of it
     h.pose, h.stamp = (1.0, 0.5), 2.0
     time.sleep(0.2)  # let the node see the new pose

@@ -157,3 +157,9 @@ def test_distributed_eval_equals_in_process(tmp_path, rendezvous):
         assert a["time"] == pytest.approx(b["time"], abs=1e-6)
         assert a["path_length"] == pytest.approx(b["path_length"], abs=1e-6)
         assert a["replans"] == b["replans"]
+        # who acted: the distributed driver tallies the Twists off the bus, the in-process runner the same
+        # commands as it executes them
+        assert a["commands"] == b["commands"] > 0
+        assert a["pid_share"] == pytest.approx(b["pid_share"], abs=1e-12)
+        assert a["override_share"] == pytest.approx(b["override_share"], abs=1e-12)
+    assert any(e["pid_share"] > 0 for e in outs["in"])  # oddpg's Q-filter hands some commands to the PID

@@ -131,3 +131,17 @@ def test_train_eval_counts_the_pid_in_the_env(name, share):
     ep = res.episodes[0]
     assert ep["steps"] > 0 and ep["pid_steps"] == round(share * ep["steps"])
     assert res.summary()["pid_share"] == share and math.isfinite(res.summary()["mean_return"])
+
+
+def test_distributed_tally_counts_each_executed_twist_once():
+    from common.messages import Twist
+    from services.stack.node import executed_tally
+
+    tw = [Twist(0.0, 0.1, 0.0, 10, "pid"),
+          Twist(0.1, 0.1, 0.0, 11, "actor"),
+          Twist(0.1, 0.1, 0.0, 11, "actor"),      # a re-announced scan answered again: one command
+          Twist(0.15, 0.0, 0.0, -1, ""),           # a watchdog stop answers no scan: not executed
+          Twist(0.2, 0.0, 0.0, 12, "override"),
+          Twist(0.3, 0.0, 0.0, 13, "follower")]    # answers the last scan (reached at 0.3): not executed
+    t = executed_tally(tw, 0.0, 0.3)
+    assert (t.commands, t.pid, t.override) == (3, 1, 1)
