@@ -82,6 +82,7 @@ def test_answers_scans_in_lockstep_and_drives_a_path(wired):
     node, s, pubs, cmds, status = wired
     tw = _until_answered(pubs, cmds, 1, 0.1)
     assert tw is not None and (tw.v, tw.w) == (0.0, 0.0)  # no path yet: idle, but answered
+    assert tw.source == "follower"  # ... by the follower's own stop, which is not the PID's
     path = Path(stamp=0.1, goal_id="g7", planner="test", status="ok", points=np.array([[2.0, 1.0]], np.float32))
     for _ in range(20):
         pubs["path"].put(path)
@@ -89,6 +90,7 @@ def test_answers_scans_in_lockstep_and_drives_a_path(wired):
             break
     tw = _until_answered(pubs, cmds, 2, 0.2)
     assert tw is not None and tw.v > 0 and tw.w > 0  # PID toward (2, 1): forward and left
+    assert tw.source == "pid"  # the wire says who decided it (Twist v2)
     st = status.wait_for(lambda m: m.goal_id == "g7" and m.state == "driving")
     assert st is not None and st.n_waypoints == 1
     assert math.isclose(st.distance_to_goal, math.hypot(2.0, 1.0), rel_tol=1e-5)
