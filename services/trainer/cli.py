@@ -296,7 +296,8 @@ def _table(rows: list[dict], title: str) -> None:
         t.add_row(str(r.get("controller", r.get("algo"))), str(r["episodes"]),
                   *(f"{r[k]:.1%}" for k in ("success_rate", "collision_rate", "timeout_rate")),
                   f"{r['mean_steps_reached']:.1f}", "-" if pid is None else f"{pid:.1%}")
-    Console(file=sys.stderr).print(t)
+    # piped (a log, CI): wide enough that controller names such as oddpg-actor are not cut
+    Console(file=sys.stderr, width=None if sys.stderr.isatty() else 120).print(t)
 
 
 def _seed_table(algorithms: dict, improvement: dict) -> None:
