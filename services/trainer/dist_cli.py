@@ -187,8 +187,15 @@ def _run_actors(cfgs, opts, keys, log_level: str) -> int:
         signal.signal(sig, lambda *_: stop.set())
     for p in procs:
         p.start()
-    while not stop.is_set() and any(p.is_alive() for p in procs):
-        time.sleep(0.2)
+    with _ActorProgress(cfgs, opts, keys) as progress:
+        while not stop.is_set() and any(p.is_alive() for p in procs):
+            progress.update(sum(p.is_alive() for p in procs))
+            time.sleep(0.2)
+        ran_out = not stop.is_set()  # every actor ended by itself (--max-steps), not by Ctrl-C
+        stop.set()
+        for p in procs:
+            p.join(10.0)
+        progress.update(sum(p.is_alive() for p in procs), finished=ran_out and all(p.exitcode == 0 for p in procs))
     stop.set()
     for p in procs:
         p.join(10.0)
@@ -201,3 +208,93 @@ def _run_actors(cfgs, opts, keys, log_level: str) -> int:
         print(f"error: actor processes failed ({', '.join(bad)})", file=sys.stderr)
         return 1
     return 0
+
+
+def _progress_options(opts):
+    """Zenoh options for the parent's own session, or None where it could take an endpoint an actor
+    needs (--listen, or a config file that listens): then the bar shows time and live actors only."""
+    from common.transport import ZenohOptions, _load_file, rendezvous_endpoint
+
+    if opts.listen:
+        return None
+    if opts.config_file:
+        try:
+            if _load_file(opts.config_file)[1].sets_listen:
+                return None
+        except ValueError:
+            return None
+        return opts
+    # connect only: never the first process at the rendezvous, which an actor would then miss
+    return ZenohOptions(mode=opts.mode, connect=opts.connect or (rendezvous_endpoint(),))
+
+
+class _ActorProgress:
+    """A progress bar on stderr for `agv actor`: env steps of finished episodes (of --max-steps per
+    actor), episodes, the rolling success rate and the policy version, from the actors' own
+    EpisodeSummary messages (the parent reads no experience: a reader there would look like a trainer)."""
+
+    def __init__(self, cfgs, opts, keys) -> None:
+        import threading
+        from collections import deque
+
+        self.names = {c.name for c in cfgs}
+        self.total = sum(c.max_steps for c in cfgs) if all(c.max_steps for c in cfgs) else None
+        self.algo = cfgs[0].algo
+        self.n = len(cfgs)
+        self.steps = self.episodes = self.version = 0
+        self.outcomes: deque[bool] = deque(maxlen=100)
+        self._lock = threading.Lock()
+        self._opts, self._keys = _progress_options(opts), keys
+        self._session = self._sub = None
+
+    def _on_episode(self, msg, _key: str) -> None:
+        if msg.actor not in self.names:
+            return
+        with self._lock:
+            self.steps += int(msg.length)
+            self.episodes += 1
+            self.outcomes.append(msg.outcome == "reached")
+            self.version = max(self.version, int(msg.policy_version))
+
+    def __enter__(self) -> _ActorProgress:
+        import sys
+
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        if self._opts is not None:
+            try:
+                from common.messages import EpisodeSummary
+                from common.transport import QoS, Subscriber, open_session
+
+                self._session = open_session(self._opts)
+                self._sub = Subscriber(self._session, self._keys.episodes_all(self.algo), EpisodeSummary,
+                                       self._on_episode, QoS.EXPERIENCE)
+            except Exception:  # no progress numbers is no reason to stop the actors
+                self._session = self._sub = None
+        self._prog = Progress(TextColumn("actors"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
+                              TimeElapsedColumn(), TextColumn("{task.fields[info]}"),
+                              console=Console(stderr=True, width=None if sys.stderr.isatty() else 120), transient=False)
+        self._prog.__enter__()
+        self._task = self._prog.add_task("actors", total=self.total, info="")
+        return self
+
+    def update(self, alive: int, finished: bool = False) -> None:
+        with self._lock:
+            steps, episodes, version = self.steps, self.episodes, self.version
+            rate = sum(self.outcomes) / len(self.outcomes) if self.outcomes else None
+        if finished and self.total is not None:
+            steps = self.total  # every actor exited 0 after its --max-steps
+        info = f"{alive}/{self.n} running, {episodes} episodes"
+        if rate is not None:
+            info += f", reached {rate:.0%} of the last {len(self.outcomes)}"
+        if self._session is not None:
+            info += f", policy v{version}"
+        self._prog.update(self._task, completed=steps, info=info)
+
+    def __exit__(self, *exc) -> None:
+        self._prog.__exit__(*exc)
+        if self._sub is not None:
+            self._sub.close()
+        if self._session is not None:
+            self._session.close()

@@ -242,3 +242,15 @@ def test_replay_shows_its_progress_on_stderr(tmp_path, rendezvous, ns):
     bar = [ln for ln in r.stderr.splitlines() if ln.startswith("replay ")]
     assert bar and "40/40" in bar[-1] and "messages" in bar[-1], r.stderr
     assert "replayed 40 messages" in r.stderr and r.stdout == ""
+
+
+def test_actor_shows_its_progress_on_stderr(rendezvous, ns):
+    """`agv actor` draws a bar of env steps (of --max-steps) with the episodes its actors report."""
+    from tests.conftest import child_env
+
+    r = _agv("actor", "--n", "1", "--max-steps", "200", "--wait-trainer", "0", "--hidden", "32,32", "--ns", ns,
+             "--log-level", "WARNING", env=child_env(rendezvous), timeout=400)
+    assert r.returncode == 0, r.stderr
+    bar = [ln for ln in r.stderr.splitlines() if ln.startswith("actors ")]
+    assert bar and "200/200 steps" in bar[-1] and "0/1 running" in bar[-1], r.stderr
+    assert "episodes" in bar[-1] and "policy v" in bar[-1]
