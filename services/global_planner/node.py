@@ -11,7 +11,8 @@ seconds of simulation time (the stamps of odom / replan) and plans again from th
 Defence in depth (common/bounds.py): a map with an absurd resolution, size or placement, and a goal,
 odometry or replan whose coordinates lie off the working map (or beyond +-1e4 m before there is
 one), or a replan with more than 10,000 obstacle points, is counted as rejected on its key and
-dropped; it never reaches the core. A new map that puts the robot's last known pose in an obstacle
+dropped; it never reaches the core (a goal off the map is answered with NavStatus "failed", so the
+sender learns why, but it does not replace the current goal). A new map that puts the robot's last known pose in an obstacle
 or off the map does not replace a working map: it is logged and held until the sim's clock goes
 back (a reset, as when the sim restarts in another world) with the robot's pose free in it; a newer
 map replaces a held one. Exceptions in a loop step are counted and logged, and the loop goes on.
@@ -26,6 +27,7 @@ import numpy as np
 
 from common.bounds import (
     Area,
+    BoundsError,
     check_goal,
     check_grid,
     check_odometry,
@@ -63,6 +65,7 @@ class PlannerNode:
         self._new_map: OccupancyGrid | None = None
         self._new_obstacles: list[tuple[np.ndarray, float]] = []  # core state changes only in step()
         self._time_reset = False
+        self._refused: tuple[Goal, str] | None = None  # the newest goal refused by the bounds check
         self._area: Area = default_area()  # where coordinates may lie: the working map's area
         self._held: tuple[GridMap, Area] | None = None  # a map that contradicts the robot's pose
         self.maps_held = 0
@@ -72,8 +75,17 @@ class PlannerNode:
         self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True, check=check_grid)
         self.node.subscribe(keys.odom, Odometry, self._on_odom, qos=QoS.SENSOR,
                             check=lambda m: check_odometry(m, self._odom_area()))
-        self.node.subscribe(keys.goal, Goal, self._on_goal, check=lambda m: check_goal(m, self._area))
+        self.node.subscribe(keys.goal, Goal, self._on_goal, check=self._check_goal)
         self.node.subscribe(keys.replan, Replan, self._on_replan, check=lambda m: check_replan(m, self._area))
+
+    def _check_goal(self, msg: Goal) -> None:
+        try:
+            check_goal(msg, self._area)
+        except BoundsError as e:  # counted and dropped by the Node; the loop tells the sender why
+            with self._lock:
+                self._refused = (msg, str(e))  # the newest only: a flood gets at most one answer a step
+            self._wake.set()
+            raise
 
     def _odom_area(self) -> Area:
         """The working map's area, grown to cover a held map: the pose that confirms it lies there."""
@@ -125,6 +137,11 @@ class PlannerNode:
             new_map, self._new_map = self._new_map, None
             new_obstacles, self._new_obstacles = self._new_obstacles, []
             time_reset, self._time_reset = self._time_reset, False
+            refused, self._refused = self._refused, None
+        if refused is not None:
+            goal, why = refused
+            self.status_pub.put(NavStatus(stamp=goal.stamp, goal_id=goal.goal_id, state="failed", waypoint_index=0,
+                                          n_waypoints=0, distance_to_goal=0.0, detail=why))
         if time_reset:
             self.core.clear_obstacles()
         if new_map is not None:

@@ -78,6 +78,13 @@ def test_hostile_goals_replans_and_grid_are_counted_dropped_and_the_next_goal_is
 
     assert h.node.node.loop_errors == 0 and h.thread.is_alive()
     assert h.paths.empty(), "a hostile message was acted on"  # no plan for any of them
+    # the sender of a goal off the map learns why (the newest refused goal is answered)
+    refusals = []
+    while not h.status.empty():
+        st = h.status.get()
+        if st.state == "failed":
+            refusals.append(st)
+    assert refusals and refusals[-1].goal_id == "far-y" and "outside the map" in refusals[-1].detail
     # the working map is still the island map: the next goal is planned round the island
     h.goal_pub.put(Goal(stamp=2.0, goal_id="after", x=5.5, y=2.5))
     path = h.next_path()
