@@ -65,7 +65,9 @@ class GlobalTrainConfig:
     guide_decay: float = 0.5     # fraction of the run over which it decays to 0
     log_every: int = 2000
     eval_targets: int = 500
-    eval_worlds: tuple[str, ...] = ("arena", "warehouse", "maze")  # not trained on
+    # the final evaluation (both modes, eval_targets each) on the training map and these (unseen) worlds;
+    # `agv plan-figures` evaluates the unseen worlds of several runs in one process (A* references shared)
+    eval_worlds: tuple[str, ...] = ()
     # SAC only. With Table 2's fixed alpha = 0.2 the entropy bonus (up to ~0.28 a point) rivals
     # the per-point reward (at most 0.8), so after ~40k steps the policy learned to dither until
     # the point limit (success fell from 95% to 65%); tuning alpha toward -act_dim keeps it at 99%.

@@ -99,8 +99,7 @@ def test_node_answers_a_goal_with_a_path_and_planning_status(harness):
     h.goal_pub.put(Goal(stamp=0.0, goal_id="g1", x=5.5, y=0.5))
     path = h.next_path()
     assert path.goal_id == "g1" and path.status in ("ok", "fallback") and path.planner == "sac"
-    assert path.stage in ("policy", "retry", "fallback")  # the island hides the goal: no line-of-sight skip
-    assert (path.stage == "fallback") == (path.status == "fallback")
+    assert path.stage == "skip" and len(path.points) == 2  # the start sees the goal along the bottom
     assert np.allclose(path.points[0], (0.5, 0.5), atol=1e-4) and np.allclose(path.points[-1], (5.5, 0.5), atol=1e-4)
     st = h.status.get(timeout=5.0)
     assert st.goal_id == "g1" and st.state == "planning"

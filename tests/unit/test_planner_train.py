@@ -20,13 +20,13 @@ from services.trainer.global_train import (
     world_grid,
 )
 
-# A short SAC run (3000 points, seed 0; about a minute of CPU) against the policy alone on
+# A short SAC run (6000 points, seed 0; about a minute of CPU) against the policy alone on
 # map8x4: one deterministic rollout, no line-of-sight skip, no retries, no shortcut, no fallback.
-# Measured: the trained policy reaches 0.70 of 60 targets from the start (0.48 of those the start
+# Measured: the trained policy reaches 0.82 of 60 targets from the start (0.66 of those the start
 # does not see); three untrained policies reach 0.08 - 0.13 (only targets within a step or two)
-# and none of the hidden ones. The bars sit between the two.
-SHORT_STEPS = 3000
-BAR_ALL, BAR_HIDDEN = 0.5, 0.3
+# and none of the hidden ones. The bars sit between the two. (3000 points were too few: 0.48 / 0.03.)
+SHORT_STEPS = 6000
+BAR_ALL, BAR_HIDDEN = 0.6, 0.4
 
 
 @pytest.mark.parametrize("algo", ["sac-paper", "dqn"])

@@ -81,12 +81,14 @@ def test_descent_reaches_the_goal_behind_a_u_wall_without_a_network_or_fallback(
 def test_descent_steps_along_the_best_progress_feature():
     obs = np.zeros((3, PlanEnvConfig().obs_dim), np.float32)
     k = PlanEnvConfig().n_rays
-    obs[:, 0] = 1.0  # the target lies along +x
+    obs[:2, 0] = 1.0  # the target lies along +x ...
+    obs[2, 1] = 1.0   # ... and for the third along +y
     obs[0, 4 + k + 4] = 0.9     # direction 4 (90 degrees) makes the most progress
     obs[1, 4 + k + 12] = 0.5    # direction 12 (270 degrees)
-    obs[2, 4 + k:4 + 2 * k] = 1.0  # a tie everywhere: the direction nearest the target's (0 degrees)
+    obs[2, 4 + k:4 + 2 * k] = 1.0  # a tie everywhere (the features clip at 1): the target's direction
     a = DescentPolicy().act(obs)
-    assert np.allclose(a, [[0.0, 1.0], [0.0, -1.0], [1.0, 0.0]], atol=1e-6)
+    assert np.allclose(a, [[0.0, 1.0], [0.0, -1.0], [0.0, 1.0]], atol=1e-6)
+    assert np.allclose(np.linalg.norm(a, axis=1), 1.0)  # full max_step steps
 
 
 # --- sac-policy: no fallback, no retries --------------------------------------------------------
