@@ -65,6 +65,7 @@ class _Inbox:
     twists: list[Twist] = field(default_factory=list)
     recording: bool = False
     last_odom: Odometry | None = None
+    arrived: dict[str, list[float]] = field(default_factory=dict)  # wall arrival times, per list
 
     def add(self, attr: str, msg) -> None:
         with self.cond:
@@ -72,16 +73,37 @@ class _Inbox:
                 self.last_odom = msg
             if self.recording:
                 getattr(self, attr).append(msg)
+                self.arrived.setdefault(attr, []).append(time.monotonic())
                 self.cond.notify_all()
 
     def start(self) -> None:
         with self.cond:
             self.odoms, self.scans, self.statuses, self.replans, self.paths, self.twists = [], [], [], [], [], []
+            self.arrived = {}
             self.recording = True
 
     def stop(self) -> None:
         with self.cond:
             self.recording = False
+
+
+def plan_times_ms(statuses: list[NavStatus], status_t: list[float], paths: list[Path], path_t: list[float],
+                  goal_id: str) -> list[float]:
+    """The planner's time per plan as the driver sees it: from its "planning" NavStatus (sent just
+    before it plans) to the Path that follows, both for ``goal_id`` (wall clock, ms). The Path has
+    no field for it, and without this the distributed runner reported 0.0 where the planner logged
+    its time. Both messages cross the same loopback from the planner's one thread, so the gap is
+    the planning time plus a little delivery jitter (about a millisecond on a busy machine)."""
+    starts = [t for st, t in zip(statuses, status_t, strict=True) if st.goal_id == goal_id and st.state == "planning"]
+    out = []
+    for path, t in zip(paths, path_t, strict=True):
+        if path.goal_id != goal_id:
+            continue
+        before = [s for s in starts if s <= t]
+        if before:
+            out.append((t - before[-1]) * 1000.0)
+            starts = [s for s in starts if s > before[-1]]
+    return out
 
 
 def _on_control_step(stamp: float) -> bool:
@@ -296,7 +318,8 @@ class DistributedStack:
         if trace is not None:
             trace.poses += [(o.x, o.y) for o in odoms]
             trace.plans += [np.asarray(p.points) for p in ib.paths if p.goal_id == goal_id]
-        plan_ms = 0.0  # the planner's own timing is in its log; Path carries no plan time
+        times = plan_times_ms(ib.statuses, ib.arrived.get("statuses", []), ib.paths, ib.arrived.get("paths", []), goal_id)
+        plan_ms = float(np.mean(times)) if times else math.nan  # nan: no plan seen (direct); null in JSON
         tally = executed_tally(ib.twists, t0, t_end)
         return EpisodeResult(outcome=outcome, time=float(t_end - t0), path_length=driven,
                              shortest_length=self.shortest(ep.start, ep.goal), replans=replans,
