@@ -22,6 +22,7 @@ _SERVICE_CLIS = (
     "services.recorder.cli",
     "services.stack.cli",
     "services.stack.plan_cli",
+    "services.stack.bench_cli",
 )
 
 for _mod in _SERVICE_CLIS:
