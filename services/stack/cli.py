@@ -347,6 +347,11 @@ DEMO_GOALS = [  # each needs the global planner: the straight line to it is bloc
 ]
 
 
+DEMO_SHORTEST_NOTE = ("* shortest: the collision-free any-angle path on the map inflated by the robot radius + 5 cm, "
+                      "the length SPL divides by; the robot may pass closer to corners than that, so its path can be "
+                      "shorter")
+
+
 def demo(
     world: Annotated[str, typer.Option(help="world")] = "arena_dynamic",
     planner: Annotated[str, typer.Option(help=PLANNER_HELP)] = "sac",
@@ -399,26 +404,34 @@ def demo(
     finally:
         stack.close()
     wall = time.monotonic() - t_wall
-    table = Table(title=f"demo on {world}: {planner} + {controller}")
-    for c in ("goal", "where", "outcome", "time (s)", "path (m)", "shortest (m)", "replans"):
+    table = Table(title=f"demo on {world}: {planner} + {controller}", caption=DEMO_SHORTEST_NOTE)
+    for c in ("goal", "where", "outcome", "sim time (s)", "path (m)", "shortest* (m)", "plan (ms)", "replans"):
         table.add_column(c, justify="right" if c not in ("where", "outcome") else "left")
     for g, r in zip(goals, results, strict=False):
         color = "green" if r.outcome == "reached" else "red"
         table.add_row(f"({g[0]:.1f}, {g[1]:.1f})", notes.get(g, ""), f"[{color}]{r.outcome}[/]", f"{r.time:.1f}",
-                      f"{r.path_length:.2f}", f"{r.shortest_length:.2f}", str(r.replans))
+                      f"{r.path_length:.2f}", f"{r.shortest_length:.2f}",
+                      f"{r.plan_ms:.1f}" if r.plan_ms == r.plan_ms else "-", str(r.replans))
     for g in goals[len(results):]:
-        table.add_row(f"({g[0]:.1f}, {g[1]:.1f})", notes.get(g, ""), "[red]not tried[/]", "-", "-", "-", "-")
+        table.add_row(f"({g[0]:.1f}, {g[1]:.1f})", notes.get(g, ""), "[red]not tried[/]", "-", "-", "-", "-", "-")
     console.print(table)
     runs = [dict(poses=tr.poses, plans=tr.plans, movers=[], goal=r.goal, start=r.start, outcome=r.outcome,
                  label=f"goal {i + 1}") for i, (tr, r) in enumerate(zip(traces, results, strict=True))]
     png = plot_trajectories(stack.grid_msg, runs, folder / "trajectory.png",
                             f"{world}: {planner} + {controller}", mover_tracks=stack.world.movers)
     reached = sum(r.outcome == "reached" for r in results)
+    sim_time = sum(r.time for r in results)
     summary = {"world": world, "planner": planner, "controller": controller, "seed": seed,
-               "goals_reached": reached, "goals": len(goals), "wall_time_s": round(wall, 1),
+               "goals_reached": reached, "goals": len(goals), "sim_time_s": round(sim_time, 1),
+               "wall_time_s": round(wall, 1),
+               "notes": {"time": "sim seconds from the goal to the outcome",
+                         "shortest_length": DEMO_SHORTEST_NOTE.removeprefix("* shortest: "),
+                         "plan_ms": "the planner's mean time per plan: from its 'planning' status to its Path"},
                "results": [r.to_json() for r in results]}
     (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    console.print(f"{reached}/{len(goals)} goals reached in {wall:.0f} s; wrote {folder / 'summary.json'} and {png}")
+    console.print(f"{reached}/{len(goals)} goals reached: {sim_time:.0f} s of sim time in {wall:.0f} s of wall time "
+                  f"(lockstep: the sim steps as fast as the services answer, start-up included); "
+                  f"wrote {folder / 'summary.json'} and {png}")
     raise typer.Exit(0 if reached == len(goals) else 1)
 
 

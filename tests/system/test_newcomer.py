@@ -254,3 +254,44 @@ def test_actor_shows_its_progress_on_stderr(rendezvous, ns):
     bar = [ln for ln in r.stderr.splitlines() if ln.startswith("actors ")]
     assert bar and "200/200 steps" in bar[-1] and "0/1 running" in bar[-1], r.stderr
     assert "episodes" in bar[-1] and "policy v" in bar[-1]
+
+
+def test_plan_times_pair_each_path_with_the_planning_status_before_it():
+    import numpy as np
+
+    from common.messages import NavStatus, Path
+    from services.stack.node import plan_times_ms
+
+    def st(gid, state):
+        return NavStatus(0.0, gid, state, 0, 0, 1.0, "")
+
+    def path(gid):
+        return Path(0.0, gid, "astar", "ok", np.zeros((2, 2), np.float32))
+
+    statuses = [st("g", "planning"), st("other", "planning"), st("g", "driving"), st("g", "planning")]
+    status_t = [10.0, 10.001, 10.2, 11.0]
+    paths = [path("g"), path("other"), path("g")]
+    path_t = [10.0297, 10.003, 11.004]
+    assert plan_times_ms(statuses, status_t, paths, path_t, "g") == pytest.approx([29.7, 4.0])
+    assert plan_times_ms(statuses, status_t, [path("g")], [9.0], "g") == []  # a path with no status before
+
+
+def test_demo_says_sim_against_wall_time_which_shortest_and_keeps_plan_ms(tmp_path, rendezvous):
+    """One short goal, the classical pair: the table names sim time and the inflated-grid shortest,
+    the last line gives sim and wall time apart, and summary.json has the planner's time (not 0.0)."""
+    import json
+
+    from tests.conftest import child_env
+
+    out = tmp_path / "demo"
+    r = _agv("demo", "--world", "arena", "--planner", "astar", "--controller", "pid", "--goals", "-2.6,-2.0",
+             "--time-limit", "60", "--out", str(out), env=child_env(rendezvous), timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "sim time (s)" in r.stderr and "shortest* (m)" in r.stderr and "inflated by the robot radius" in r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    (res,) = summary["results"]
+    assert res["outcome"] == "reached"
+    assert res["plan_ms"] is not None and res["plan_ms"] > 0.0
+    assert summary["sim_time_s"] == pytest.approx(res["time"], abs=0.05) and summary["wall_time_s"] > 0
+    last = [ln for ln in r.stderr.splitlines() if "goals reached" in ln][-1]
+    assert "1/1 goals reached" in last and "s of sim time in" in last and "s of wall time" in last
