@@ -15,6 +15,7 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_
 _SERVICE_CLIS = (
     "services.tools.cli",
     "services.sim.cli",
+    "services.sim.world_cli",
     "services.global_planner.cli",
     "services.local_controller.cli",
     "services.trainer.cli",

@@ -1,6 +1,7 @@
 """World files (DESIGN.md section 4): TOML -> a validated :class:`World`, and its occupancy grid.
 
-A world is given by name (a file shipped in ``services/sim/worlds/``) or by path. Every problem
+A world is given by name (a file shipped in ``services/sim/worlds/``), by path, or as a generated
+world ``gen:FAMILY[:seed=N][:key=value...]`` (``services/sim/procgen.py``). Every problem
 raises :class:`WorldError` whose message names the file, the entry and the problem, so the CLI can
 print it as one line.
 
@@ -30,6 +31,7 @@ import numpy as np
 from common.bounds import WORLD_LIMITS
 
 WORLDS_DIR = Path(__file__).parent / "worlds"
+GEN_PREFIX = "gen:"  # a generated world's name: gen:FAMILY[:seed=N][:key=value...] (services/sim/procgen.py)
 PERIMETER_THICKNESS = 0.1
 OBSTACLE_HEIGHT = 0.5
 BOUNDS_TOL = 1e-6
@@ -132,6 +134,17 @@ def shape_aabb(shape: Shape) -> tuple[float, float, float, float]:
     return shape.cx - ex, shape.cy - ey, shape.cx + ex, shape.cy + ey
 
 
+def point_distance(shape: Shape, x: float, y: float) -> float:
+    """signed_distance for one point, in plain floats: the same formula without numpy's per-call
+    overhead (~50x faster on one point), for checks that loop over shapes."""
+    if isinstance(shape, CylinderShape):
+        return math.hypot(x - shape.cx, y - shape.cy) - shape.radius
+    c, s = math.cos(shape.yaw), math.sin(shape.yaw)
+    dx, dy = x - shape.cx, y - shape.cy
+    lx, ly = abs(dx * c + dy * s) - shape.hx, abs(-dx * s + dy * c) - shape.hy
+    return math.hypot(max(lx, 0.0), max(ly, 0.0)) + min(max(lx, ly), 0.0)
+
+
 def clearance(world: World, x: float, y: float) -> float:
     """Distance from a point to the nearest static shape (negative inside one)."""
     px, py = np.array([x]), np.array([y])
@@ -190,8 +203,8 @@ def rasterize(world: World, resolution: float = 0.05) -> Grid:
         r1 = min(int(math.ceil((y1 - ymin) / resolution)) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
-        gx, gy = np.meshgrid(cx[c0:c1], cy[r0:r1])
-        occ[r0:r1, c0:c1] |= signed_distance(s, gx, gy) < half
+        # a row and a column broadcast against each other: the same values as a meshgrid, without it
+        occ[r0:r1, c0:c1] |= signed_distance(s, cx[None, c0:c1], cy[r0:r1, None]) < half
     return Grid(np.where(occ, 100, 0).astype(np.int8), resolution, xmin, ymin)
 
 
@@ -260,7 +273,14 @@ class _Ctx:
 
 
 def load_world(world: str | Path) -> World:
-    """Load and validate a world by name or path; raises WorldError (one line) on any problem."""
+    """Load and validate a world by name, path or ``gen:`` name; raises WorldError (one line) on any problem.
+
+    This is the one place a world name is resolved (the sim, eval, training, planning and the demo
+    all come here), so a generated world works wherever a world is named."""
+    if isinstance(world, str) and world.startswith(GEN_PREFIX):
+        from services.sim.procgen import load_gen  # imports this module: resolved at call time
+
+        return load_gen(world)
     path = resolve_world(world)
     source = str(path)
     try:
@@ -443,9 +463,8 @@ def _check_start(ctx: _Ctx, entry: str, w: World, labels: list[str], x: float, y
     xmin, ymin, xmax, ymax = w.bounds
     if not (xmin < x < xmax and ymin < y < ymax):
         raise ctx.err(entry, f"{[x, y]} lies outside the bounds {list(w.bounds)}")
-    px, py = np.array([x]), np.array([y])
     for s, label in zip(w.statics, labels):
-        d = float(signed_distance(s, px, py)[0])
+        d = point_distance(s, x, y)
         if d < ROBOT_RADIUS:
             where = "inside" if d < 0 else f"within the robot radius ({ROBOT_RADIUS} m) of"
             raise ctx.err(entry, f"{[x, y]} is {where} {label}")
