@@ -114,8 +114,10 @@ def register(app: typer.Typer) -> None:
         steps: Annotated[int, typer.Option()] = 100_000,
         seed: Annotated[int, typer.Option()] = 0,
         out: Annotated[Path, typer.Option()] = Path("runs/global"),
+        world: Annotated[str, typer.Option(help="the training map: a world name, TOML path or gen: name")] = "map8x4",
     ) -> None:
         """Train the global planner (services.trainer.global_train)."""
+        _check_world(world)
         try:
             from services.trainer import global_train
         except ModuleNotFoundError as e:
@@ -126,7 +128,7 @@ def register(app: typer.Typer) -> None:
             fail(f"--algo must be one of {', '.join(global_train.ALGOS)}, got {algo!r}")
         if steps <= 0:
             fail("--steps must be positive")
-        global_train.train(algo=algo, steps=steps, seed=seed, out=out)
+        global_train.train(algo=algo, steps=steps, seed=seed, out=out, world=world)
 
     @train.command("eval")
     def eval_(
@@ -147,7 +149,7 @@ def register(app: typer.Typer) -> None:
         if len(ws) > len(algo):
             fail("more --weights than --algo")
         ws += ["-"] * (len(algo) - len(ws))
-        _check_world(world)
+        _check_world(world, training=False)  # evaluating on a benchmark world is what it is for
         import torch
 
         torch.set_num_threads(1)
@@ -247,7 +249,7 @@ def _register_plan_figures(app: typer.Typer) -> None:
         if not ws:
             fail("--worlds is empty")
         for w in ws:
-            _check_world(w)
+            _check_world(w, training=False)
         if targets <= 0:
             fail("--targets must be positive")
         from services.trainer.global_train import plan_figures as run
@@ -262,15 +264,26 @@ def _register_plan_figures(app: typer.Typer) -> None:
 
 
 
-def _check_world(world: str) -> None:
-    from services.sim.world import WORLDS_DIR
+def _check_world(world: str, training: bool = True) -> None:
+    """Every world of a comma list exists; a gen: world is built (milliseconds, no pybullet) so a bad
+    name fails here, and training refuses the benchmark's seeds (services/sim/procgen.py)."""
+    from services.sim.world import GEN_PREFIX, WORLDS_DIR, WorldError, load_world
     from services.trainer.envs import split_worlds
 
     names = split_worlds(world)
     if not names:
         fail("--world is empty")
     for w in names:
-        if not (Path(w).is_file() or (WORLDS_DIR / f"{w}.toml").is_file()):
+        if w.startswith(GEN_PREFIX):
+            from services.sim.procgen import check_training_world
+
+            try:
+                load_world(w)
+                if training:
+                    check_training_world(w)
+            except WorldError as e:
+                fail(str(e))
+        elif not (Path(w).is_file() or (WORLDS_DIR / f"{w}.toml").is_file()):
             fail(f"{w}: no such world (name in services/sim/worlds or a TOML path)")
 
 

@@ -295,3 +295,19 @@ def test_demo_says_sim_against_wall_time_which_shortest_and_keeps_plan_ms(tmp_pa
     assert summary["sim_time_s"] == pytest.approx(res["time"], abs=0.05) and summary["wall_time_s"] > 0
     last = [ln for ln in r.stderr.splitlines() if "goals reached" in ln][-1]
     assert "1/1 goals reached" in last and "s of sim time in" in last and "s of wall time" in last
+
+
+def test_the_readmes_agv_plan_example_plans():
+    """The README's own `agv plan` line (its goal was once inside a cylinder's clearance) gives a path."""
+    import json
+    import re
+    import shlex
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    lines = [ln.split("#")[0] for ln in readme.splitlines() if re.match(r"^agv plan ", ln)]
+    assert lines, "the README has no `agv plan` example"
+    for line in lines:
+        r = _agv(*shlex.split(line)[1:], timeout=120)
+        assert r.returncode == 0, f"{line}: {r.stdout} {r.stderr}"
+        assert json.loads(r.stdout)["status"] in ("ok", "fallback") and json.loads(r.stdout)["points"]
