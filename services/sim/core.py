@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from common.messages import LaserScan, OccupancyGrid, Odometry
+from services.sim.lidar2d import Lidar2D
 from services.sim.pb import pybullet
 from services.sim.world import (
     OBSTACLE_HEIGHT,
@@ -64,6 +65,9 @@ class RobotConfig:
     brake_w: float = 5.0  # rad/s^2
 
 
+LIDAR_CASTERS = ("fast", "pybullet")
+
+
 @dataclass(frozen=True)
 class LidarConfig:
     """180 degrees in front, 360 beams of 0.5 degree, 10 m, small noise, a few dropped beams."""
@@ -73,6 +77,13 @@ class LidarConfig:
     range_max: float = 10.0
     noise_std: float = 0.01  # m, Gaussian on every return
     dropout: float = 0.005  # probability that a beam returns nothing (inf)
+    # who casts the beams: "fast" (services/sim/lidar2d.py, the exact 2-D cast these 2.5-D worlds
+    # allow) or "pybullet" (rayTestBatch, whose convex cast places a surface to within 1 mm)
+    caster: str = "fast"
+
+    def __post_init__(self) -> None:
+        if self.caster not in LIDAR_CASTERS:
+            raise ValueError(f"lidar caster must be one of {', '.join(LIDAR_CASTERS)}, got {self.caster!r}")
 
     @property
     def angle_increment(self) -> float:
@@ -155,6 +166,23 @@ def _extent(shape: Shape) -> float:
     return math.hypot(shape.hx, shape.hy)
 
 
+def lidar_noise(ranges: np.ndarray, rng: np.random.Generator, lc: LidarConfig, range_min: float) -> np.ndarray:
+    """The sensor model on top of either caster's exact ranges (inf = no return): Gaussian noise on
+    every return, clipped at range_min, returns beyond range_max and dropped beams made inf.
+
+    Both noise draws happen on every scan, so the noise stream does not depend on what was hit (nor
+    on the caster)."""
+    n = ranges.shape[0]
+    noise = rng.normal(0.0, lc.noise_std, n) if lc.noise_std > 0 else 0.0
+    drop = rng.random(n) < lc.dropout if lc.dropout > 0 else None
+    out = np.maximum(ranges + noise, range_min)
+    gone = out > lc.range_max  # inf (no return) included
+    if drop is not None:
+        gone |= drop
+    out[gone] = np.inf
+    return out.astype(np.float32)
+
+
 def step_kinematics(cfg: RobotConfig, x: float, y: float, th: float, v: float, w: float,
                     cmd_v: float, cmd_w: float, dt: float,
                     brake: bool = False) -> tuple[float, float, float, float, float]:
@@ -206,6 +234,10 @@ class SimCore:
             self.robots[name] = st
         self._angles = lidar.angles()
         self._r0 = robot.radius + 0.005  # rays start just outside the own body
+        # the 2-D caster sees what rayTestBatch sees: statics, movers and the other robots
+        self.lidar2d = (Lidar2D(self.world.statics, [m.shape for m in self.movers], self._angles, self._r0,
+                                lidar.range_max, len(self.robots) - 1, robot.radius)
+                        if lidar.caster == "fast" else None)
         self.reset(seed)
 
     # ------------------------------------------------------------------ building
@@ -383,7 +415,17 @@ class SimCore:
     # ------------------------------------------------------------------ sensing
     def scan(self, robot: str = "r0") -> np.ndarray:
         """One lidar scan: float32 ranges from the robot centre, inf where no return (or dropped)."""
-        st, lc = self.robots[robot], self.lidar_cfg
+        st = self.robots[robot]
+        if self.lidar2d is not None:
+            others = [(o.x, o.y) for o in self.robots.values() if o is not st]
+            ranges = self.lidar2d.cast(st.x, st.y, st.theta, self.mover_xy, others)
+        else:
+            ranges = self._raytest(st)
+        return lidar_noise(ranges, st.rng, self.lidar_cfg, self.robot_cfg.radius)
+
+    def _raytest(self, st: RobotState) -> np.ndarray:
+        """pybullet's exact-to-1-mm ranges (float64, inf where no return) from one rayTestBatch."""
+        lc = self.lidar_cfg
         ang = st.theta + self._angles
         c, s = np.cos(ang), np.sin(ang)
         n, z, r0, rmax = lc.n_beams, PLANE_Z, self._r0, lc.range_max
@@ -394,14 +436,7 @@ class SimCore:
         hits = self.p.rayTestBatch(frm, to, physicsClientId=self.cid)
         # one C-level pass over the result tuples; a miss has hit fraction 1.0 (and object id -1)
         frac = np.fromiter(map(_FRACTION, hits), np.float64, n)
-        hit = frac < 1.0
-        ranges = r0 + frac * (rmax - r0)
-        # always draw both, so the noise stream does not depend on what was hit
-        noise = st.rng.normal(0.0, lc.noise_std, n) if lc.noise_std > 0 else 0.0
-        drop = st.rng.random(n) < lc.dropout if lc.dropout > 0 else np.zeros(n, bool)
-        ranges = np.maximum(ranges + noise, self.robot_cfg.radius)
-        ranges[~hit | drop | (ranges > rmax)] = np.inf
-        return ranges.astype(np.float32)
+        return np.where(frac < 1.0, r0 + frac * (rmax - r0), np.inf)
 
     def bare_scan(self, robot: str = "r0") -> tuple:
         """Only the rayTestBatch call of a scan, for the benchmark's baseline."""

@@ -75,13 +75,15 @@ class AgvNavEnv(gym.Env):
 
     def __init__(self, world: str | Path | World = "open8x8", max_steps: int = 500,
                  reward: RewardConfig = RewardConfig(), robot: RobotConfig = RobotConfig(),
-                 lidar: LidarConfig | dict[str, Any] = LidarConfig(),
+                 lidar: LidarConfig | dict[str, Any] | str = LidarConfig(),
                  observation: ObservationConfig = ObservationConfig(),
                  start: Sequence[float] | None = None, goal: Sequence[float] | None = None,
                  goal_sampler: GoalSamplerConfig | dict[str, Any] = GoalSamplerConfig(),
                  min_goal_distance: float | None = None, line_of_sight_goals: bool | None = None,
                  render_mode: str | None = None) -> None:
         super().__init__()
+        if isinstance(lidar, str):  # the caster alone: "fast" or "pybullet"
+            lidar = LidarConfig(caster=lidar)
         if isinstance(lidar, dict):
             lidar = LidarConfig(**lidar)
         if isinstance(goal_sampler, dict):
