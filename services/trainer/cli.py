@@ -228,7 +228,8 @@ def _register_plan_figures(app: typer.Typer) -> None:
 
     @app.command("plan-figures")
     def plan_figures(
-        runs: Annotated[list[Path], typer.Argument(help="run folders of agv train global (log.jsonl, weights)")],
+        runs: Annotated[list[Path], typer.Argument(
+            help="run folders of agv train global (log.jsonl, weights), or weights files (evaluated as runs)")],
         out: Annotated[Path, typer.Option(help="folder for the PNGs and the table")] = Path("runs/global_figures"),
         baselines: Annotated[str, typer.Option(
             help="network-free planners to add, comma separated ('' = none)")] = "descent,astar",
@@ -239,8 +240,8 @@ def _register_plan_figures(app: typer.Typer) -> None:
     ) -> None:
         """Figure 7 (the policy alone and as run, per algorithm), Figure 8 (reward and loss) and the planner table (per world: own-path success over seeds, mean and range, and stage shares)."""
         for r in runs:
-            if not (r / "log.jsonl").is_file():
-                fail(f"{r}: no log.jsonl (not a run folder of agv train global)")
+            if not ((r / "log.jsonl").is_file() or (r.is_file() and r.suffix == ".safetensors")):
+                fail(f"{r}: neither a run folder of agv train global (log.jsonl) nor a .safetensors file")
         names = tuple(b for b in (x.strip() for x in baselines.split(",")) if b)
         for b in names:
             if b not in ("descent", "astar"):

@@ -538,22 +538,22 @@ def planner_table(groups: dict[str, list[dict[str, Any]]], worlds: tuple[str, ..
 
 def table_markdown(rows: list[dict[str, Any]], trained_on: str = "map8x4") -> str:
     """The planner table as markdown: one table per world."""
-    from services.global_planner.core import STAGES
-
+    cols = ("skip", "policy", "retry", "fallback", "no_path")  # the order a plan tries them
     out = []
     for w in dict.fromkeys(r["world"] for r in rows):
         seen = "trained on" if w == trained_on else "unseen"
-        out += [f"### {w} ({seen}; {rows[0]['targets']} targets from the start)", "",
+        mine = [x for x in rows if x["world"] == w]
+        out += [f"### {w} ({seen}; {mine[0]['targets']} targets from the start)", "",
                 "| planner | seeds | own path: mean [min-max] | not in LOS | length / A* | "
-                + " | ".join(STAGES[:-1]) + " | no_path | median ms |",
-                "|---|---|---|---|---|" + "---|" * (len(STAGES) - 1) + "---|---|"]
-        for r in (x for x in rows if x["world"] == w):
+                + " | ".join(cols) + " | median ms |",
+                "|---|---|---|---|---|" + "---|" * len(cols) + "---|"]
+        for r in mine:
             st = r["stage_shares_mean"]
             rng = f" [{r['success_min']:.3f}-{r['success_max']:.3f}]" if r["seeds"] > 1 else ""
             ratio = f"{r['length_ratio_mean']:.3f}" if r["length_ratio_mean"] else "-"
-            cells = " | ".join(f"{st.get(k, 0.0):.3f}" for k in (*STAGES[:-1], "no_path"))
-            if r["planner"] == "astar":
-                cells = " | ".join("-" for _ in STAGES[:-1]) + f" | {st.get('no_path', 0.0):.3f}"
+            cells = " | ".join(f"{st.get(k, 0.0):.3f}" for k in cols)
+            if r["planner"] == "astar":  # its own stage, "astar", is the whole of its "own path"
+                cells = " | ".join("-" for _ in cols[:-1]) + f" | {st.get('no_path', 0.0):.3f}"
             out.append(f"| {r['planner']} | {r['seeds']} | {r['success_mean']:.3f}{rng} | {r['success_non_los_mean']:.3f} "
                        f"| {ratio} | {cells} | {r['median_plan_ms']:.1f} |")
         out.append("")
@@ -650,8 +650,8 @@ def _figure7(groups: dict[str, list[dict[str, Any]]], summary: dict[str, dict[st
             row = summary[algo][world + suffix]
             seeds = "" if len(g) == 1 else (f"\n{len(g)} seeds: mean {row['mean']:.1%}, range "
                                             f"{row['min']:.1%}-{row['max']:.1%}")
-            name = row_name(algo, suffix)
-            ax.set(title=f"{name} ({label}): own path {row['mean']:.1%} of {len(res)}{seeds}")
+            name = row_name(algo, suffix) if suffix else f"{algo} ({label})"
+            ax.set(title=f"{name}: own path {row['mean']:.1%} of {len(res)}{seeds}")
             ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     f7 = out / "figure7_targets.png"
@@ -660,12 +660,40 @@ def _figure7(groups: dict[str, list[dict[str, Any]]], summary: dict[str, dict[st
     return f7
 
 
+def weights_run(path: Path, out: Path) -> Path:
+    """A run folder for a weights file without one (the shipped files: their training logs are not
+    kept): ``out/weights_<stem>`` with a copy of the file and a log holding only the config its
+    metadata records, so it is evaluated like a run (no Figure 8 curve). A folder is returned as is."""
+    if path.is_dir():
+        return path
+    import shutil
+
+    from common.rl.io import read_metadata
+
+    try:
+        meta = read_metadata(path)
+    except Exception as e:  # not a safetensors file (the reader's own error types)
+        raise ValueError(f"{path}: not a weights file ({e})") from None
+    algo = meta.get("planner") or meta.get("algo")
+    if algo not in ALGOS:
+        raise ValueError(f"{path}: holds {algo!r} weights, not a learned planner's ({', '.join(ALGOS)})")
+    trained = meta.get("trained") or {}
+    d = out / f"weights_{path.stem}"
+    d.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(path, d / f"{algo}.safetensors")
+    rec = {"type": "config", "algo": algo, "world": trained.get("world", "map8x4"), "seed": trained.get("seed"),
+           "weights": str(path)}
+    (d / "log.jsonl").write_text(json.dumps(rec) + "\n")
+    return d
+
+
 def plan_figures(runs: list[Path], out: Path, baselines: tuple[str, ...] = ("descent", "astar"),
                  worlds: tuple[str, ...] = EVAL_WORLDS, targets: int = 500, reevaluate: bool = False) -> list[Path]:
     """What `agv plan-figures` does: evaluate what is missing (each run's weights on ``worlds``, as
     run and alone; the network-free ``baselines`` on the same targets, kept in ``out``), then
     :func:`plot_runs`."""
     out.mkdir(parents=True, exist_ok=True)
+    runs = [weights_run(Path(r), out) for r in runs]
     for r in runs:
         rec = read_run(Path(r))
         have = (rec["eval"] or {}).get("evals", {})

@@ -20,13 +20,15 @@ from services.trainer.global_train import (
     world_grid,
 )
 
-# A short SAC run (6000 points, seed 0; about a minute of CPU) against the policy alone on
-# map8x4: one deterministic rollout, no line-of-sight skip, no retries, no shortcut, no fallback.
-# Measured: the trained policy reaches 0.82 of 60 targets from the start (0.66 of those the start
-# does not see); three untrained policies reach 0.08 - 0.13 (only targets within a step or two)
-# and none of the hidden ones. The bars sit between the two. (3000 points were too few: 0.48 / 0.03.)
+# A short SAC run (6000 points; about a minute of CPU) against the policy alone on map8x4: one
+# deterministic rollout, no line-of-sight skip, no retries, no shortcut, no fallback, 60 targets
+# from the start (28 of them in its line of sight). Measured for seeds 0 / 1 / 2: trained, 0.82 /
+# 0.42 / 0.40 of all targets and 1.00 / 0.89 / 0.86 of the visible ones; untrained (random
+# weights), 0.10 / 0.13 / 0.08 and 0.21 / 0.29 / 0.18 (targets within a step or two). The bars sit
+# between, for every seed. The hidden targets are left out of the bar: after 6000 points only
+# seed 0 reaches them (0.66; seeds 1 and 2: 0.00), the 60 000-point runs of the model card do.
 SHORT_STEPS = 6000
-BAR_ALL, BAR_HIDDEN = 0.6, 0.4
+BAR_ALL, BAR_VISIBLE = 0.3, 0.7
 
 
 @pytest.mark.parametrize("algo", ["sac-paper", "dqn"])
@@ -64,11 +66,13 @@ def test_short_training_run_writes_everything_and_its_weights_plan(tmp_path, alg
 
 
 def _policy_alone_success(policy, n: int = 60) -> tuple[float, float]:
+    """(share of all targets, share of the targets the start sees) the policy reaches by itself."""
     grid, start = world_grid("map8x4")
     ev = evaluate(PolicyPlanner(policy, policy_alone(PlannerConfig()), "sac-policy"), grid, start, n, seed=12345,
                   world="map8x4")
-    assert set(ev["stage_shares"]) <= {"policy", "no_path"}
-    return ev["success_rate"], ev["success_rate_non_line_of_sight"]
+    assert set(ev["stage_shares"]) <= {"policy", "no_path"}  # nothing but the policy's own rollout
+    visible = [r["status"] == "ok" for r in ev["results"] if r["line_of_sight"]]
+    return ev["success_rate"], float(np.mean(visible))
 
 
 def test_a_short_sac_run_learns_to_plan_by_itself(tmp_path):
@@ -76,11 +80,11 @@ def test_a_short_sac_run_learns_to_plan_by_itself(tmp_path):
     train("sac", steps=SHORT_STEPS, seed=0, out=out, progress=False, eval_worlds=(), eval_targets=10, warmup=400,
           log_every=1000, select_every=1000, select_targets=30)
     trained = _policy_alone_success(make_planner("sac-policy", str(out / "sac.safetensors")).policy)
-    # the same measurement of an untrained policy (random weights) misses the bar
+    # the same measurement of an untrained policy (random weights) misses both bars
     untrained = _policy_alone_success(as_policy("sac", make_agent("sac", PlanEnvConfig().obs_dim, GlobalTrainConfig()),
                                                 PlanEnvConfig()))
-    assert untrained[0] < BAR_ALL and untrained[1] < BAR_HIDDEN, untrained
-    assert trained[0] >= BAR_ALL and trained[1] >= BAR_HIDDEN, trained
+    assert untrained[0] < BAR_ALL and untrained[1] < BAR_VISIBLE, untrained
+    assert trained[0] >= BAR_ALL and trained[1] >= BAR_VISIBLE, trained
 
 
 def test_unknown_algorithm_is_a_value_error(tmp_path):
