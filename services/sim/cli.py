@@ -31,6 +31,7 @@ def sim(
     duration: Annotated[float, typer.Option("--duration", help="stop after this many s of sim time (0 = never)")] = 0.0,
     noise: Annotated[float, typer.Option("--lidar-noise", help="std of the range noise (m)")] = 0.01,
     dropout: Annotated[float, typer.Option("--lidar-dropout", help="probability of a dropped beam")] = 0.005,
+    lidar: Annotated[str, typer.Option("--lidar", help="lidar caster: fast (the exact 2-D cast) or pybullet (rayTestBatch)")] = "fast",
     list_worlds: Annotated[bool, typer.Option("--list-worlds", help="print the shipped worlds and exit")] = False,
     snapshot: Annotated[str | None, typer.Option("--snapshot", help="write a top view of the world to this PNG and exit")] = None,
     ns: NsOpt = DEFAULT_NS,
@@ -52,6 +53,8 @@ def sim(
         fail(f"--robots has a name twice: {robots}")
     if not 0.0 <= dropout <= 1.0 or noise < 0:
         fail("--lidar-noise must be >= 0 and --lidar-dropout in [0, 1]")
+    if lidar not in ("fast", "pybullet"):  # core.LIDAR_CASTERS, without importing the sim for a usage error
+        fail(f"--lidar must be fast or pybullet, got {lidar!r}")
     try:
         w = worlds.load_world(world)
     except worlds.WorldError as e:
@@ -75,7 +78,7 @@ def sim(
     opts = zenoh_options(connect, listen, mode, zenoh_config)
     setup_logging(log_level)
     try:
-        node = SimNode(w, names, cfg, opts, ns, lidar=LidarConfig(noise_std=noise, dropout=dropout))
+        node = SimNode(w, names, cfg, opts, ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar))
     except ValueError as e:
         fail(str(e))
     except Exception as e:  # zenoh could not open (port in use, bad config)

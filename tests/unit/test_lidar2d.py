@@ -364,3 +364,12 @@ def test_the_caster_is_a_sim_option():
     e = AgvNavEnv("arena", lidar={"caster": "fast"})
     assert e.core.lidar2d is not None
     e.close()
+
+
+def test_agv_sim_takes_the_caster():
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    res = CliRunner().invoke(app, ["sim", "--lidar", "gpu", "--world", "arena"])
+    assert res.exit_code == 2 and "--lidar must be fast or pybullet" in res.output, res.output
