@@ -68,6 +68,12 @@ class Keys:
     def sim_reset(self) -> str:
         return self._r("sim/reset")
 
+    @property
+    def ground_truth(self) -> str:
+        """The sim's true pose (an Odometry), published only with odometry noise on: for evaluation
+        and mapping checks, never read by a controller, planner or mapper (DESIGN.md section 7)."""
+        return self._r("ground_truth")
+
     # namespace-wide topics
     @property
     def map(self) -> str:
@@ -113,6 +119,7 @@ class Keys:
 
 _ROBOT_LEAVES: dict[str, type[m.Message]] = {
     "odom": m.Odometry,
+    "ground_truth": m.Odometry,
     "laser_scan": m.LaserScan,
     "cmd_vel": m.Twist,
     "goal": m.Goal,

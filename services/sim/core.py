@@ -77,6 +77,9 @@ class LidarConfig:
     range_max: float = 10.0
     noise_std: float = 0.01  # m, Gaussian on every return
     dropout: float = 0.005  # probability that a beam returns nothing (inf)
+    # m: each reset draws a bias uniformly in [-range_bias, range_bias], added to every return of
+    # that robot's episode (a miscalibrated range offset); 0 = none, and then no draw at all
+    range_bias: float = 0.0
     # who casts the beams: "fast" (services/sim/lidar2d.py, the exact 2-D cast these 2.5-D worlds
     # allow) or "pybullet" (rayTestBatch, whose convex cast places a surface to within 1 mm)
     caster: str = "fast"
@@ -84,6 +87,10 @@ class LidarConfig:
     def __post_init__(self) -> None:
         if self.caster not in LIDAR_CASTERS:
             raise ValueError(f"lidar caster must be one of {', '.join(LIDAR_CASTERS)}, got {self.caster!r}")
+        for name, lo, hi in (("noise_std", 0.0, 1.0), ("dropout", 0.0, 1.0), ("range_bias", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"lidar {name} must be within [{lo:g}, {hi:g}], got {v!r}")
 
     @property
     def angle_increment(self) -> float:
@@ -102,6 +109,38 @@ class LidarConfig:
         return self.angle_min + self.angle_increment * np.arange(self.n_beams)
 
 
+@dataclass(frozen=True)
+class OdomNoiseConfig:
+    """Wheel odometry that drifts, as a real robot's does; off by default (the classical baselines'
+    figures are without it). With it on, a robot's Odometry is dead-reckoned from measured
+    velocities: each step v and w are off by a relative error drawn with std ``velocity_error``
+    (0.02 = 2 %), and w carries a gyro-like bias of ``heading_drift`` rad/s whose sign is drawn per
+    episode (0.0087 rad/s = 0.5 deg/s). The true pose stays in RobotState (x, y, theta)."""
+
+    velocity_error: float = 0.0
+    heading_drift: float = 0.0  # rad/s
+
+    def __post_init__(self) -> None:
+        for name, hi in (("velocity_error", 0.5), ("heading_drift", 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= hi):
+                raise ValueError(f"odometry {name} must be within [0, {hi}], got {v!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.velocity_error > 0.0 or self.heading_drift > 0.0
+
+
+def integrate_arc(x: float, y: float, th: float, v: float, w: float, dt: float) -> tuple[float, float, float]:
+    """The exact unicycle arc over dt (what step_kinematics does after its limits): dead reckoning."""
+    if abs(w) < 1e-9:
+        return x + v * math.cos(th) * dt, y + v * math.sin(th) * dt, th
+    th1 = th + w * dt
+    x += v / w * (math.sin(th1) - math.sin(th))
+    y -= v / w * (math.cos(th1) - math.cos(th))
+    return x, y, (th1 + math.pi) % (2 * math.pi) - math.pi
+
+
 @dataclass
 class RobotState:
     name: str
@@ -118,6 +157,12 @@ class RobotState:
     goal: tuple[float, float] | None = None
     body: int = -1
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    # odometry noise (OdomNoiseConfig): the dead-reckoned pose and measured (v, w); None when off
+    odom: tuple[float, float, float] | None = None
+    odom_vw: tuple[float, float] = (0.0, 0.0)
+    drift: float = 0.0  # rad/s, this episode's heading drift
+    odom_rng: np.random.Generator | None = None
+    range_bias: float = 0.0  # m, this episode's lidar range bias (LidarConfig.range_bias)
 
     @property
     def pose(self) -> tuple[float, float, float]:
@@ -215,11 +260,12 @@ class SimCore:
 
     def __init__(self, world: World | str | Path = "open8x8", robots: Sequence[str] = ("r0",),
                  robot: RobotConfig = RobotConfig(), lidar: LidarConfig = LidarConfig(),
-                 seed: int = 0) -> None:
+                 seed: int = 0, odom_noise: OdomNoiseConfig = OdomNoiseConfig()) -> None:
         if not robots or len(set(robots)) != len(robots):
             raise ValueError(f"robots must be distinct names, got {list(robots)}")
         self.world = world if isinstance(world, World) else load_world(world)
         self.robot_cfg, self.lidar_cfg = robot, lidar
+        self.odom_noise = odom_noise
         self.p = pybullet()
         self.cid = self.p.connect(self.p.DIRECT)
         self.t, self._t_ns = 0.0, 0
@@ -307,6 +353,12 @@ class SimCore:
             st.braking = False
             st.collided, st.collided_with = False, ""
             st.rng = np.random.default_rng([self.seed, i])
+            b = self.lidar_cfg.range_bias  # its own stream, so the per-beam noise is the same with or without it
+            st.range_bias = float(np.random.default_rng([self.seed, i, 1]).uniform(-b, b)) if b > 0 else 0.0
+            if self.odom_noise.enabled:  # its own stream: the lidar's noise is the same with it on or off
+                st.odom_rng = np.random.default_rng([self.seed, i, 2])
+                st.drift = self.odom_noise.heading_drift * (1.0 if st.odom_rng.random() < 0.5 else -1.0)
+                st.odom, st.odom_vw = st.pose, (0.0, 0.0)
             if name == target:
                 st.goal = None if goal is None else (float(goal[0]), float(goal[1]))
             self._place_robot(st)
@@ -379,6 +431,19 @@ class SimCore:
                 if name in before:
                     st.x, st.y, st.theta = before[name]
                     self._place_robot(st)
+        if self.odom_noise.enabled:
+            for st in self.robots.values():
+                self._dead_reckon(st, dt)
+
+    def _dead_reckon(self, st: RobotState, dt: float) -> None:
+        """Odometry from the velocities the robot really had this step, each measured with an
+        error, plus the heading drift (a stopped robot's heading drifts too, as a gyro's does)."""
+        cfg, rng = self.odom_noise, st.odom_rng
+        assert st.odom is not None and rng is not None
+        ev, ew = rng.normal(0.0, cfg.velocity_error, 2) if cfg.velocity_error > 0 else (0.0, 0.0)
+        vm, wm = st.v * (1.0 + float(ev)), st.w * (1.0 + float(ew)) + st.drift
+        st.odom = integrate_arc(*st.odom, vm, wm, dt)
+        st.odom_vw = (vm, wm)
 
     def step(self, v: float, w: float, robot: str = "r0", dt: float | None = None) -> RobotState:
         """Single-robot convenience: command one robot, advance the world, return its state."""
@@ -421,6 +486,8 @@ class SimCore:
             ranges = self.lidar2d.cast(st.x, st.y, st.theta, self.mover_xy, others)
         else:
             ranges = self._raytest(st)
+        if st.range_bias:
+            ranges = ranges + st.range_bias
         return lidar_noise(ranges, st.rng, self.lidar_cfg, self.robot_cfg.radius)
 
     def _raytest(self, st: RobotState) -> np.ndarray:
@@ -466,8 +533,24 @@ class SimCore:
 
     # ------------------------------------------------------------------ messages
     def odometry(self, robot: str = "r0") -> Odometry:
+        """What the robot's odometry reports: the true pose, or with odometry noise on the
+        dead-reckoned one (DESIGN.md section 7, "Noise")."""
+        st = self.robots[robot]
+        if st.odom is not None:
+            (x, y, th), (v, w) = st.odom, st.odom_vw
+            return Odometry(stamp=self.t, x=x, y=y, theta=th, v=v, w=w)
+        return self.ground_truth(robot)
+
+    def ground_truth(self, robot: str = "r0") -> Odometry:
+        """The true pose and velocities, for evaluation (published on ground_truth when the
+        odometry is noisy; no controller, planner or mapper reads it)."""
         st = self.robots[robot]
         return Odometry(stamp=self.t, x=st.x, y=st.y, theta=st.theta, v=st.v, w=st.w)
+
+    def odom_pose(self, robot: str = "r0") -> tuple[float, float, float]:
+        """The pose the odometry reports (the true pose when odometry noise is off)."""
+        st = self.robots[robot]
+        return st.odom if st.odom is not None else st.pose
 
     def laser_scan(self, ranges: np.ndarray, seq: int) -> LaserScan:
         lc = self.lidar_cfg
@@ -548,6 +631,10 @@ class SimRunner:
         self.watchdog_stops = {r: 0 for r in core.robot_names}
         self._tick = 0
         self.last_scan: dict[str, LaserScan] = {}
+        # with odometry noise the node also publishes the true pose, taken at each odometry tick
+        # (stamped alike); off, nothing is kept (an in-process run reads the core's state instead)
+        self.collect_truth = False
+        self.truth: list[tuple[str, Odometry]] = []
 
     def reset(self, seed: int | None = None, start: Sequence[float] | None = None,
               goal: Sequence[float] | None = None, robot: str | None = None) -> Outgoing:
@@ -593,6 +680,8 @@ class SimRunner:
                 return out
 
     def _odom(self, r: str) -> tuple[str, Odometry]:
+        if self.collect_truth:
+            self.truth.append((r, self.core.ground_truth(r)))
         return r, self.core.odometry(r)
 
     def _scan(self, r: str) -> tuple[str, LaserScan]:

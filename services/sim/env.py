@@ -23,7 +23,7 @@ import numpy as np
 
 from common.grid import CostMap, GridMap
 from common.observation import ObservationBuilder, ObservationConfig
-from services.sim.core import LidarConfig, RobotConfig, SimCore
+from services.sim.core import LidarConfig, OdomNoiseConfig, RobotConfig, SimCore
 from services.sim.world import World
 
 
@@ -80,7 +80,8 @@ class AgvNavEnv(gym.Env):
                  start: Sequence[float] | None = None, goal: Sequence[float] | None = None,
                  goal_sampler: GoalSamplerConfig | dict[str, Any] = GoalSamplerConfig(),
                  min_goal_distance: float | None = None, line_of_sight_goals: bool | None = None,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None,
+                 odom_noise: OdomNoiseConfig | dict[str, Any] = OdomNoiseConfig()) -> None:
         super().__init__()
         if isinstance(lidar, str):  # the caster alone: "fast" or "pybullet"
             lidar = LidarConfig(caster=lidar)
@@ -96,7 +97,9 @@ class AgvNavEnv(gym.Env):
             observation = replace(observation, n_beams=lidar.n_beams)
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-        self.core = SimCore(world, ("r0",), robot, lidar)
+        if isinstance(odom_noise, dict):
+            odom_noise = OdomNoiseConfig(**odom_noise)
+        self.core = SimCore(world, ("r0",), robot, lidar, odom_noise=odom_noise)
         self.world = self.core.world
         self.reward_cfg, self.robot_cfg, self.lidar_cfg = reward, robot, lidar
         self.sampler = goal_sampler
@@ -129,6 +132,11 @@ class AgvNavEnv(gym.Env):
     @property
     def pose(self) -> tuple[float, float, float]:
         return self.core.robots["r0"].pose
+
+    @property
+    def odom_pose(self) -> tuple[float, float, float]:
+        """The pose the robot's odometry reports: ``pose`` itself unless odometry noise is on."""
+        return self.core.odom_pose("r0")
 
     @property
     def velocity(self) -> tuple[float, float]:
@@ -285,7 +293,11 @@ class AgvNavEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         st = self.core.robots["r0"]
-        obs = self.obs_builder.build(st.x, st.y, st.theta, st.v, st.w, self.goal)
+        # the policy sees what the odometry reports (the true state unless odometry noise is on),
+        # as it does at run time from the odom topic
+        x, y, th = self.core.odom_pose("r0")
+        v, w = st.odom_vw if st.odom is not None else (st.v, st.w)
+        obs = self.obs_builder.build(x, y, th, v, w, self.goal)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)
 
     def _info(self) -> dict[str, Any]:
@@ -293,6 +305,7 @@ class AgvNavEnv(gym.Env):
         info: dict[str, Any] = {
             "distance": self.distance, "collision_count": self.collision_count, "min_range": self.min_range,
             "contact": st.collided, "pose": st.pose, "velocity": (st.v, st.w), "goal": self.goal,
+            "true_pose": st.pose, "odom_pose": self.core.odom_pose("r0"),
             "t": self.core.t, "steps": self.steps,
         }
         if self.outcome is not None:

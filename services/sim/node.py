@@ -36,7 +36,7 @@ from common.keys import Keys
 from common.messages import LaserScan, OccupancyGrid, Odometry, Replan, ResetRequest, Twist
 from common.node import Node
 from common.transport import QoS, ZenohOptions
-from services.sim.core import ClockConfig, LidarConfig, Outgoing, RobotConfig, SimCore, SimRunner
+from services.sim.core import ClockConfig, LidarConfig, OdomNoiseConfig, Outgoing, RobotConfig, SimCore, SimRunner
 from services.sim.world import World
 
 log = logging.getLogger("agv.sim")
@@ -72,11 +72,13 @@ class _Pending:
 class SimNode:
     def __init__(self, world: World | str, robots: Sequence[str] = ("r0",), cfg: SimNodeConfig = SimNodeConfig(),
                  opts: ZenohOptions = ZenohOptions(), ns: str = "agv", robot_cfg: RobotConfig = RobotConfig(),
-                 lidar: LidarConfig = LidarConfig(), clock: ClockConfig = ClockConfig()) -> None:
+                 lidar: LidarConfig = LidarConfig(), clock: ClockConfig = ClockConfig(),
+                 odom_noise: OdomNoiseConfig = OdomNoiseConfig()) -> None:
         self.cfg = cfg
         self.keys = {r: Keys(ns, r) for r in robots}  # validates names before anything opens
-        self.core = SimCore(world, tuple(robots), robot_cfg, lidar, seed=cfg.seed)
+        self.core = SimCore(world, tuple(robots), robot_cfg, lidar, seed=cfg.seed, odom_noise=odom_noise)
         self.runner = SimRunner(self.core, clock)
+        self.runner.collect_truth = odom_noise.enabled
         self.node = Node("sim", opts, Keys(ns, robots[0]))
         self.pending = _Pending()
         self.stale_cmds = 0
@@ -90,6 +92,9 @@ class SimNode:
         qos = QoS.EXPERIENCE if cfg.clock == "lockstep" else QoS.SENSOR
         self._odom = {r: self.node.publisher(k.odom, Odometry, qos) for r, k in self.keys.items()}
         self._scan = {r: self.node.publisher(k.laser_scan, LaserScan, qos) for r, k in self.keys.items()}
+        # the true pose, only when the odometry drifts (DESIGN.md section 7): for evaluation, never control
+        self._truth = ({r: self.node.publisher(k.ground_truth, Odometry, qos) for r, k in self.keys.items()}
+                       if odom_noise.enabled else {})
         self._collision = {r: self.node.publisher(k.replan, Replan, QoS.COMMAND) for r, k in self.keys.items()}
         self._cmd_subs = []
         for r, k in self.keys.items():
@@ -137,6 +142,10 @@ class SimNode:
                 self._odom[robot].put(msg)
             else:
                 self._scan[robot].put(msg)
+        if self.runner.truth:
+            truth, self.runner.truth = self.runner.truth, []
+            for robot, msg in truth:
+                self._truth[robot].put(msg)
 
         for robot, st in self.core.robots.items():
             if st.collided and robot not in self._collided:
