@@ -22,7 +22,7 @@ from services.cliutil import (
 
 
 def sim(
-    world: Annotated[str, typer.Option("--world", "-w", help="shipped world name or a TOML path")] = "arena",
+    world: Annotated[str, typer.Option("--world", "-w", help="shipped world name, a TOML path, or gen:FAMILY[:seed=N][:key=value...]")] = "arena",
     robot: RobotOpt = DEFAULT_ROBOT,
     robots: Annotated[str | None, typer.Option("--robots", help="several robots in one world: r0,r1,...")] = None,
     clock: Annotated[str, typer.Option("--clock", help="realtime or lockstep")] = "realtime",
@@ -31,7 +31,14 @@ def sim(
     duration: Annotated[float, typer.Option("--duration", help="stop after this many s of sim time (0 = never)")] = 0.0,
     noise: Annotated[float, typer.Option("--lidar-noise", help="std of the range noise (m)")] = 0.01,
     dropout: Annotated[float, typer.Option("--lidar-dropout", help="probability of a dropped beam")] = 0.005,
+    bias: Annotated[float, typer.Option(
+        "--lidar-bias", help="range bias bound (m): each reset adds one bias drawn in [-b, b] to every return")] = 0.0,
     lidar: Annotated[str, typer.Option("--lidar", help="lidar caster: fast (the exact 2-D cast) or pybullet (rayTestBatch)")] = "fast",
+    odom_vel_error: Annotated[float, typer.Option(
+        "--odom-vel-error", help="odometry noise: std of the per-step relative error on v and w (0.02 = 2%; 0 = off)")] = 0.0,
+    odom_drift: Annotated[float, typer.Option(
+        "--odom-drift", help="odometry noise: heading drift in rad/s, sign drawn per reset (0.0087 = 0.5 deg/s; 0 = off); "
+                             "with odometry noise the true pose goes out on {ns}/{robot}/ground_truth")] = 0.0,
     list_worlds: Annotated[bool, typer.Option("--list-worlds", help="print the shipped worlds and exit")] = False,
     snapshot: Annotated[str | None, typer.Option("--snapshot", help="write a top view of the world to this PNG and exit")] = None,
     ns: NsOpt = DEFAULT_NS,
@@ -51,8 +58,8 @@ def sim(
         make_keys(ns, r)
     if len(set(names)) != len(names):
         fail(f"--robots has a name twice: {robots}")
-    if not 0.0 <= dropout <= 1.0 or noise < 0:
-        fail("--lidar-noise must be >= 0 and --lidar-dropout in [0, 1]")
+    if not 0.0 <= dropout <= 1.0 or noise < 0 or not 0.0 <= bias <= 1.0:
+        fail("--lidar-noise must be >= 0, --lidar-dropout in [0, 1] and --lidar-bias in [0, 1]")
     if lidar not in ("fast", "pybullet"):  # core.LIDAR_CASTERS, without importing the sim for a usage error
         fail(f"--lidar must be fast or pybullet, got {lidar!r}")
     try:
@@ -68,17 +75,20 @@ def sim(
             fail(f"{snapshot}: cannot write: {e.strerror}")
         print(snapshot)
         return
-    from services.sim.core import LidarConfig
+    from services.sim.core import LidarConfig, OdomNoiseConfig
     from services.sim.node import SimNode, SimNodeConfig
 
     try:
         cfg = SimNodeConfig(clock=clock, rtf=rtf, seed=seed, duration=duration)
+        odom_noise = OdomNoiseConfig(velocity_error=odom_vel_error, heading_drift=odom_drift)
     except ValueError as e:
         fail(str(e))
     opts = zenoh_options(connect, listen, mode, zenoh_config)
     setup_logging(log_level)
     try:
-        node = SimNode(w, names, cfg, opts, ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar))
+        node = SimNode(w, names, cfg, opts, ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar,
+                                                                  range_bias=bias),
+                       odom_noise=odom_noise)
     except ValueError as e:
         fail(str(e))
     except Exception as e:  # zenoh could not open (port in use, bad config)
