@@ -72,3 +72,51 @@ def make_keys(ns: str = DEFAULT_NS, robot: str = DEFAULT_ROBOT) -> Keys:
         return Keys(ns, robot)
     except ValueError as e:
         fail(str(e))
+
+
+# which weights each learned part takes (the `algo` in a safetensors file's metadata)
+CONTROLLER_WEIGHTS = {"oddpg": ("oddpg", "ddpg"), "oddpg-actor": ("oddpg", "ddpg"), "ddpg": ("ddpg", "oddpg"),
+                      "dqn": ("dqn",)}
+
+
+def weights_kind(path: str) -> tuple[str, str] | None:
+    """(algo, part) of a weights file from its safetensors header alone (no torch): part is
+    "planner" for the global planner's (they record the planning env and cost map), else
+    "controller". None when the file is not readable safetensors (the loader then says why)."""
+    import json
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            (n,) = struct.unpack("<Q", f.read(8))
+            if not 0 < n < 100_000_000:
+                return None
+            meta = json.loads(f.read(n)).get("__metadata__") or {}
+    except (OSError, ValueError, struct.error):
+        return None
+    algo = str(meta.get("algo", "?"))
+    return algo, "planner" if ("env" in meta or "costmap" in meta) else "controller"
+
+
+def weights_mismatch(path: str | None, part: str, algo: str) -> str | None:
+    """One line when ``path`` holds weights for another part or algorithm than ``part`` running
+    ``algo`` takes ("these are sac planner weights; the controller takes oddpg/ddpg/dqn weights"),
+    else None. Files it cannot read are left to the loader's own message."""
+    if path is None:
+        return None
+    kind = weights_kind(path)
+    if kind is None:
+        return None
+    file_algo, file_part = kind
+    if part == "controller":
+        accepted = CONTROLLER_WEIGHTS.get(algo, ())
+        takes = "/".join(dict.fromkeys(a for v in CONTROLLER_WEIGHTS.values() for a in v))
+    else:  # the registry's other planners (sac-policy, descent, ...) take what their base takes
+        accepted = (algo,) if algo in ("sac", "ddpg", "dqn") else ()
+        takes = algo if accepted else "planner"
+    if file_part != part:
+        return f"{path}: these are {file_algo} {file_part} weights; the {part} takes {takes} weights"
+    if accepted and file_algo not in accepted:
+        return (f"{path}: these are {file_algo} {file_part} weights; the {part} --algo {algo} takes "
+                f"{'/'.join(accepted)} weights")
+    return None

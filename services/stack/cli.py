@@ -307,6 +307,12 @@ def eval_cmd(
 
 
 def _make_runner(world, planner, controller, distributed, planner_weights, controller_weights):
+    from services.cliutil import weights_mismatch
+
+    for path, part, algo in ((planner_weights, "planner", planner), (controller_weights, "controller", controller)):
+        wrong = weights_mismatch(path, part, algo)  # before any process starts: say what the file is
+        if wrong:
+            fail(wrong)
     try:
         if distributed:
             from services.stack.node import DistributedStack

@@ -311,3 +311,34 @@ def test_the_readmes_agv_plan_example_plans():
         r = _agv(*shlex.split(line)[1:], timeout=120)
         assert r.returncode == 0, f"{line}: {r.stdout} {r.stderr}"
         assert json.loads(r.stdout)["status"] in ("ok", "fallback") and json.loads(r.stdout)["points"]
+
+
+@pytest.mark.parametrize("args, said", [
+    (("--controller", "oddpg", "--controller-weights", "services/global_planner/weights/sac.safetensors"),
+     "these are sac planner weights; the controller takes oddpg/ddpg/dqn weights"),
+    (("--controller", "dqn", "--controller-weights", "services/local_controller/weights/oddpg.safetensors"),
+     "these are oddpg controller weights; the controller --algo dqn takes dqn weights"),
+    (("--planner", "sac", "--planner-weights", "services/local_controller/weights/ddpg.safetensors"),
+     "these are ddpg controller weights; the planner takes sac weights"),
+])
+def test_weights_for_another_part_say_what_the_file_is(args, said):
+    r = _agv("eval", "arena", "--limit", "1", *args)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and said in lines[0], r.stderr
+
+
+def test_weights_kind_reads_the_shipped_files():
+    from pathlib import Path
+
+    from services.cliutil import weights_kind, weights_mismatch
+
+    root = Path(__file__).resolve().parents[2] / "services"
+    for f in (root / "global_planner" / "weights").glob("*.safetensors"):
+        assert weights_kind(str(f)) == (f.stem, "planner")
+        assert weights_mismatch(str(f), "planner", f.stem) is None
+    for f in (root / "local_controller" / "weights").glob("*.safetensors"):
+        algo, part = weights_kind(str(f))
+        assert part == "controller" and f.stem.startswith(algo)
+        assert weights_mismatch(str(f), "controller", algo) is None
+    assert weights_kind(str(root.parent / "README.md")) is None
