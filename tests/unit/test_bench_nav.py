@@ -105,38 +105,26 @@ def test_the_stack_scans_with_the_benchmark_lidar_noise():
     assert abs(float(err[np.isfinite(err)].std()) - 0.01) < 0.002
 
 
-class _Straight:
-    """A SimRunner stand-in: the robot drives straight along x at 0.5 m/s, exactly."""
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def reset(self, seed=None, start=None, goal=None, robot=None):
-        self.t = 0.0
-        return [("r0", Odometry(stamp=0.0, x=0.0, y=0.0, theta=0.0, v=0.0, w=0.0))]
-
-    def lockstep(self, commands):
-        out = []
-        for _ in range(2):
-            self.t += 0.05
-            out.append(("r0", Odometry(stamp=self.t, x=0.5 * self.t, y=0.0, theta=0.0, v=0.5, w=0.0)))
-        return out
-
-
 def test_odometry_noise_drifts_the_pose_the_stack_sees():
-    def run(noise, seed):
-        r = nav.NoisyOdometry(_Straight(), noise)
-        r.reset(seed=seed)
-        for _ in range(100):  # 10 s
-            out = r.lockstep({})
-        return out[-1][1]
+    suite = nav.build_suite(["clutter"], worlds_per_cell=1, episodes_per_world=1)
+    t = suite.tasks[0]
 
-    a = run(nav.OdomNoise(0.02, 0.5), 3)
-    assert abs(abs(math.degrees(a.theta)) - 5.0) < 1e-6  # 0.5 deg/s for 10 s
-    assert 0.01 < abs(a.y) < 1.0 and abs(a.x - 5.0) < 0.2  # the 5 m drive, bent by the drift
-    assert run(nav.OdomNoise(0.02, 0.5), 3) == a  # seeded per episode
-    b = run(nav.OdomNoise(0.0, 0.0), 3)
-    assert abs(b.x - 5.0) < 1e-9 and b.y == 0.0 and b.theta == 0.0
+    def drive(noise):
+        stack = nav.make_stack(t.world, nav.Method("astar", "pid"), noise)
+        try:
+            out = stack.sim.reset(seed=9, start=t.episodes[0].start)
+            for _ in range(100):  # 10 s turning on the spot: the robot stays clear of everything
+                out = stack.sim.lockstep({stack.robot: (0.0, 0.5)})
+            odom = [m for _, m in out if isinstance(m, Odometry)][-1]
+            return odom, stack.core.ground_truth(stack.robot)
+        finally:
+            stack.close()
+
+    odom, truth = drive(nav.OdomNoise(0.02, 0.5))
+    err = math.degrees((odom.theta - truth.theta + math.pi) % (2 * math.pi) - math.pi)
+    assert 3.0 < abs(err) < 8.0, err  # 0.5 deg/s for 10 s, plus the 2% error on 5 rad turned
+    odom, truth = drive(None)
+    assert (odom.x, odom.y, odom.theta) == (truth.x, truth.y, truth.theta)
     assert nav.OdomNoise.parse("0.02,0.5") == nav.OdomNoise(0.02, 0.5)
     for bad in ("0.02", "x,1", "0.9,0.5", "0.02,-1"):
         with pytest.raises(ValueError):

@@ -15,10 +15,11 @@ with fixed numbers (never ``hash()``), so two builds, in any process, give the s
   heading); goals: cell centres of ``procgen.reachable_points`` (the robot radius + 0.1 m fits
   everywhere on the way) >= ``MIN_GOAL_DISTANCE`` (2 m, as in the shipped sets) from their start;
 - sensing: lidar noise on for every run (sigma 0.01 m, 1% dropouts, ``LIDAR_NOISE_STD`` /
-  ``LIDAR_DROPOUT``); odometry noise optional (``OdomNoise``: a per-step velocity error and a heading
-  drift). The sim has no odometry-noise option yet, so ``NoisyOdometry`` is the benchmark's own
-  stand-in: it dead-reckons the pose from the noisy velocities and hands that to the planner and
-  controller; scans, collisions and the ground-truth goal distance stay the sim's true pose.
+  ``LIDAR_DROPOUT``; no range bias); odometry noise optional (``OdomNoise`` -> the sim's
+  ``OdomNoiseConfig``: a per-step velocity error and a heading drift). With it on, the planner and
+  controller see the dead-reckoned odometry; scans, collisions and each episode's
+  ``true_goal_distance`` are the sim's true pose (``true_success_rate`` counts a reached goal only
+  if the true pose is within ``GROUND_TRUTH_TOL``).
 - the time limit per world: ``max(60, 3 * (width + height))`` sim seconds.
 
 ``build_suite`` refuses (SuiteError) any world whose seed is outside the reserved range.
@@ -309,11 +310,15 @@ def parse_method(name: str) -> Method:
 
 @dataclass(frozen=True)
 class OdomNoise:
-    """Odometry noise: each odometry step's v and w are off by a factor 1 + N(0, velocity_error), and
-    the heading drifts at drift_deg_s (sign drawn per episode)."""
+    """``--odom-noise``: the sim's odometry noise (services/sim/core.py OdomNoiseConfig): each step's
+    v and w are off by a relative error with std velocity_error, and the heading drifts at
+    drift_deg_s (sign drawn per episode); the sim dead-reckons the odometry the stack sees."""
 
     velocity_error: float = 0.02
     drift_deg_s: float = 0.5
+
+    def sim_config(self, cls):
+        return cls(velocity_error=self.velocity_error, heading_drift=math.radians(self.drift_deg_s))
 
     @staticmethod
     def parse(text: str) -> OdomNoise:
@@ -331,66 +336,18 @@ class OdomNoise:
         return OdomNoise(ve, dr)
 
 
-ODOM_STREAM = 7_302
-
-
-class NoisyOdometry:
-    """Wraps a SimRunner: the Odometry it returns is dead-reckoned from noisy velocities (the
-    benchmark's stand-in until the sim has its own odometry noise); scans are untouched."""
-
-    def __init__(self, runner, noise: OdomNoise) -> None:
-        self.runner, self.noise = runner, noise
-        self.rng = np.random.default_rng(ODOM_STREAM)
-        self.est: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self.last_t = 0.0
-        self.drift = 0.0
-
-    def __getattr__(self, name: str):
-        return getattr(self.runner, name)
-
-    def reset(self, seed=None, start=None, goal=None, robot=None):
-        from common.messages import Odometry
-
-        out = self.runner.reset(seed, start, goal, robot)
-        self.rng = np.random.default_rng([ODOM_STREAM, int(seed or 0)])
-        self.drift = math.radians(self.noise.drift_deg_s) * (1.0 if self.rng.random() < 0.5 else -1.0)
-        res = []
-        for r, msg in out:
-            if isinstance(msg, Odometry):
-                self.est, self.last_t = (msg.x, msg.y, msg.theta), msg.stamp
-            res.append((r, msg))
-        return res
-
-    def lockstep(self, commands):
-        return [self._noisy(r, m) for r, m in self.runner.lockstep(commands)]
-
-    def _noisy(self, r, msg):
-        from common.messages import Odometry
-
-        if not isinstance(msg, Odometry):
-            return r, msg
-        dt = max(0.0, msg.stamp - self.last_t)
-        e = self.noise.velocity_error
-        v = msg.v * (1.0 + e * float(self.rng.standard_normal()))
-        w = msg.w * (1.0 + e * float(self.rng.standard_normal())) + self.drift
-        x, y, th = self.est
-        mid = th + 0.5 * w * dt
-        x, y, th = x + v * math.cos(mid) * dt, y + v * math.sin(mid) * dt, th + w * dt
-        th = (th + math.pi) % (2 * math.pi) - math.pi
-        self.est, self.last_t = (x, y, th), msg.stamp
-        return r, Odometry(stamp=msg.stamp, x=x, y=y, theta=th, v=v, w=w)
-
-
 def make_stack(world: str, method: Method, odom_noise: OdomNoise | None = None):
-    """A NavStack with the benchmark's sensing: lidar noise on, odometry noise if asked for."""
+    """A NavStack with the benchmark's sensing: lidar noise on, the sim's odometry noise if asked for."""
+    from services.sim.core import OdomNoiseConfig
     from services.stack.core import NavStack
 
     stack = NavStack(world, method.planner, method.controller)
     core = stack.core
-    # SimCore.scan reads lidar_cfg on every scan (the noise stream is seeded per episode by reset)
+    # both are read by SimCore on every reset / scan / step (NavStack resets the sim per episode,
+    # which seeds the lidar's and the odometry's streams from the episode's seed)
     core.lidar_cfg = dataclasses.replace(core.lidar_cfg, noise_std=LIDAR_NOISE_STD, dropout=LIDAR_DROPOUT)
-    if odom_noise is not None and (odom_noise.velocity_error > 0 or odom_noise.drift_deg_s > 0):
-        stack.sim = NoisyOdometry(stack.sim, odom_noise)
+    if odom_noise is not None:
+        core.odom_noise = odom_noise.sim_config(OdomNoiseConfig)
     return stack
 
 
