@@ -139,13 +139,14 @@ def ledge_room() -> PlanningContext:
     return PlanningContext(CostMap(GridMap(d, 0.1), 0.0, 0.0))
 
 
-class SampledOnly(DescentPolicy):
-    """Descent that walks into the wall (+x) when deterministic: only a sampled rollout succeeds."""
+class SampledOnly(StepPolicy):
+    """Walks into the ledge (+y) when deterministic; sampled, it steps straight at the target."""
 
     def act(self, obs, deterministic=True):
         if deterministic:
-            return np.tile(np.array([1.0, 0.0], np.float32), (len(obs), 1))
-        return super().act(obs, deterministic=True)
+            return super().act(obs)
+        rel = np.asarray(obs, np.float64)[:, 0:2]
+        return (rel / np.linalg.norm(rel, axis=1, keepdims=True)).astype(np.float32)
 
 
 def test_each_stage_is_reported():
@@ -162,10 +163,13 @@ def test_each_stage_is_reported():
     assert res.status == "no_path" and res.stage == "policy"
     # the goal in line of sight: the straight segment
     assert PolicyPlanner(StepPolicy(), PlannerConfig()).plan(ctx, s, (3.0, 1.0)).stage == "skip"
-    # the deterministic rollout fails, a sampled one reaches the goal behind the box of box_world
-    bctx = PlanningContext.from_grid(box_world())
-    res = PolicyPlanner(SampledOnly(), PlannerConfig(tries=3, fallback=False)).plan(bctx, (1.0, 1.0), (5.0, 1.0))
+    # the deterministic rollout fails, a sampled one reaches the goal at full steps: a retry too
+    cfg = replace_cfg(no_skip, shorten=(), tries=3, fallback=False)
+    res = PolicyPlanner(SampledOnly((0.0, 1.0)), cfg).plan(ctx, s, (2.8, 1.5))
     assert res.status == "ok" and res.stage == "retry"
+    res = PolicyPlanner(SampledOnly((0.0, 1.0)), replace_cfg(cfg, tries=1)).plan(ctx, s, (2.8, 1.5))
+    assert res.status == "no_path" and "collision" in res.detail  # without the sampled ones
+    bctx = PlanningContext.from_grid(box_world())
     # A*: its own stage, and the fallback's
     assert AStarPlanner().plan(bctx, (1.0, 1.0), (5.0, 1.0)).stage == "astar"
     res = PolicyPlanner(StepPolicy((1.0, 0.0)), PlannerConfig(tries=2)).plan(bctx, (1.0, 1.0), (5.0, 1.0))
