@@ -47,7 +47,6 @@ import numpy as np
 
 from common.grid import CostMap
 
-
 STATES = ("field", "paper")
 
 

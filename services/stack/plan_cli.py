@@ -14,7 +14,14 @@ from typing import Annotated
 import typer
 
 from services.cliutil import fail
-from services.global_planner.cli import AlgoOpt, NoFallbackOpt, TriesOpt, WeightsOpt, make_or_fail, planner_config
+from services.global_planner.cli import (
+    AlgoOpt,
+    NoFallbackOpt,
+    TriesOpt,
+    WeightsOpt,
+    make_or_fail,
+    planner_config,
+)
 
 
 def register(app: typer.Typer) -> None:

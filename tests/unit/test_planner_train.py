@@ -9,7 +9,14 @@ import json
 import numpy as np
 import pytest
 
-from services.global_planner.core import STAGES, PlannerConfig, PlanningContext, PolicyPlanner, make_planner, policy_alone
+from services.global_planner.core import (
+    STAGES,
+    PlannerConfig,
+    PlanningContext,
+    PolicyPlanner,
+    make_planner,
+    policy_alone,
+)
 from services.global_planner.env import PlanEnvConfig
 from services.trainer.global_train import (
     GlobalTrainConfig,
