@@ -442,6 +442,16 @@ def demo(
 
 
 def _default_goals(world: str) -> list[tuple[float, float]]:
+    from services.sim.world import GEN_PREFIX
+
+    if world.startswith(GEN_PREFIX):  # a generated world has no scenario set: four goals drawn from it
+        import numpy as np
+
+        from services.sim.procgen import load_gen, valid_goals
+
+        # reachable on the planner's inflation (radius + 0.15 m), 2 m or more from the start, fixed per world
+        goals = valid_goals(load_gen(world), 4, np.random.default_rng(0), min_distance=2.0, margin=0.15)
+        return [(float(x), float(y)) for x, y in goals]
     from services.stack.metrics import load_scenarios
     from services.stack.scenarios import resolve_scenarios
 
