@@ -841,8 +841,9 @@ def _segment_distance(px: float, py: float, a: np.ndarray, b: np.ndarray) -> np.
 def _ray_reach(clear: np.ndarray, grid: GridMap, p: np.ndarray, dirs: np.ndarray, need: float,
                start: tuple[float, float, float], keep: float, max_len: float) -> np.ndarray:
     """For rays from p along unit vectors dirs [k, 2]: how far each runs (m) with grid clearance >=
-    need at every sample and never within keep of the start."""
-    step = grid.resolution / 2
+    need at every sample (one per cell length: the band of cells under ``need`` >= 0.2 m around any
+    wall is wider than that, so no wall is stepped over) and never within keep of the start."""
+    step = grid.resolution
     s = np.arange(1, max(int(max_len / step), 1) + 1) * step
     xs = p[0] + dirs[:, 0:1] * s
     ys = p[1] + dirs[:, 1:2] * s
@@ -857,7 +858,7 @@ def _ray_reach(clear: np.ndarray, grid: GridMap, p: np.ndarray, dirs: np.ndarray
 def _movers(reach_: Reach, start: tuple[float, float, float], mp: MoverParams,
             rng: np.random.Generator) -> list[dict[str, Any]]:
     """Cylinders on 2-4 waypoints through the reachable space. Each leg runs along a ray from the
-    last waypoint (the 4 axis directions and 12 random ones: corridors and aisles are axis-aligned)
+    last waypoint (the 4 axis directions and 6 random ones: corridors and aisles are axis-aligned)
     as far as the path keeps the mover's radius plus 5 cm from the statics and ``START_KEEP`` plus
     its radius from the start; the radius shrinks to fit the widest free space there is."""
     out: list[dict[str, Any]] = []
@@ -866,33 +867,38 @@ def _movers(reach_: Reach, start: tuple[float, float, float], mp: MoverParams,
     grid, clear = reach_.grid, reach_.cost.clearance
     rows, cols = reach_.cells
     pts = reach_.points()
-    cell_clear = clear[rows, cols]
-    # waypoints keep START_KEEP + their radius (<= 0.3) from the start: only those cells are of use
-    near = np.hypot(pts[:, 0] - start[0], pts[:, 1] - start[1]) >= START_KEEP + 0.15
-    pts, cell_clear = pts[near], cell_clear[near]
-    to_start = np.hypot(pts[:, 0] - start[0], pts[:, 1] - start[1])
-    widest = float(cell_clear[to_start >= START_KEEP + 0.4].max(initial=0.0))
     xmin, ymin, xmax, ymax = grid.bounds
-    max_len = min(10.0, math.hypot(xmax - xmin, ymax - ymin))
+    max_len = min(8.0, math.hypot(xmax - xmin, ymax - ymin))
+
+    def first_point(radius: float) -> np.ndarray | None:
+        """A random reachable cell with room for the mover, away from the start: rejection-sampled
+        in small batches, since testing every cell of the map costs more than the rest together."""
+        for _ in range(12):
+            k = rng.integers(len(pts), size=min(48, len(pts)))
+            p = pts[k]
+            ok = (clear[rows[k], cols[k]] >= radius + 0.1) & (np.hypot(p[:, 0] - start[0], p[:, 1] - start[1])
+                                                             >= START_KEEP + radius)
+            if ok.any():
+                return p[int(np.argmax(ok))]
+        return None
+
     for _ in range(mp.movers):
         radius = round(float(rng.uniform(0.15, 0.3)), 2)
         speed = mp.speed if mp.speed is not None else round(float(rng.uniform(0.2, 0.6)), 2)
         n_wp = int(rng.integers(2, 5))
-        radius = min(radius, round(math.floor((widest - 0.1) * 100) / 100, 2))
-        if radius < 0.1:
-            raise GenError("no room for a mover in this world (ask for fewer movers)")
-        keep = START_KEEP + radius
-        idx = np.flatnonzero((cell_clear >= radius + 0.1) & (to_start >= keep))
-        cand = pts[idx]
         path: list[np.ndarray] = []
-        for min_len in (1.5, 1.5, 1.5, 0.8, 0.8, 0.4):  # shorter legs only where long ones do not fit
-            if len(cand) == 0:
-                break
-            path = [cand[int(rng.integers(len(cand)))]]
+        # shorter legs, then a slimmer mover, only where the first tries do not fit
+        for min_len, slim in ((1.5, 0.0), (1.5, 0.0), (1.5, 0.05), (0.8, 0.05), (0.8, 0.1), (0.4, 0.15)):
+            r = max(0.1, round(radius - slim, 2))
+            keep = START_KEEP + r
+            p0 = first_point(r)
+            if p0 is None:
+                continue
+            path = [p0]
             while len(path) < n_wp:
-                ang = np.concatenate([np.arange(4) * (math.pi / 2), rng.uniform(-math.pi, math.pi, 12)])
+                ang = np.concatenate([np.arange(4) * (math.pi / 2), rng.uniform(-math.pi, math.pi, 6)])
                 dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-                reach_len = _ray_reach(clear, grid, path[-1], dirs, radius + 0.05, start, keep, max_len)
+                reach_len = _ray_reach(clear, grid, path[-1], dirs, r + 0.05, start, keep, max_len)
                 fits = np.flatnonzero(reach_len >= min_len)
                 if len(fits) == 0:
                     break
@@ -900,6 +906,7 @@ def _movers(reach_: Reach, start: tuple[float, float, float], mp: MoverParams,
                 d = float(rng.uniform(min_len, reach_len[k]))
                 path.append(path[-1] + d * dirs[k])
             if len(path) >= 2:
+                radius = r
                 break
         if len(path) < 2:
             raise GenError("no room for a mover in this world (ask for fewer movers)")
@@ -909,7 +916,7 @@ def _movers(reach_: Reach, start: tuple[float, float, float], mp: MoverParams,
             gap = float(np.hypot(*(b - a)))
             if gap > 1e-6:
                 back = _ray_reach(clear, grid, a, ((b - a) / gap)[None], radius + 0.05, start, keep, gap)
-                if back[0] >= gap - grid.resolution / 2:
+                if back[0] >= gap - grid.resolution:
                     mode = "loop"
         out.append({"shape": "cylinder", "radius": radius,
                     "waypoints": [[round(float(x), 3), round(float(y), 3)] for x, y in path],
