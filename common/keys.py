@@ -14,6 +14,7 @@ from common import messages as m
 DEFAULT_NS = "agv"
 DEFAULT_ROBOT = "r0"
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
+ACK_LEAF = "ack"  # {ns}/experience/{algo}/ack: never an actor's name
 
 
 def check_chunk(value: str, what: str) -> str:
@@ -80,7 +81,13 @@ class Keys:
         return f"{self.ns}/map"
 
     def experience(self, algo: str, actor: str) -> str:
+        if actor == ACK_LEAF:
+            raise ValueError(f"actor name {actor!r} is reserved (the trainer's acknowledgements)")
         return f"{self.ns}/experience/{check_chunk(algo, 'algo')}/{check_chunk(actor, 'actor')}"
+
+    def experience_ack(self, algo: str) -> str:
+        """The trainer's ExperienceAck (durable seq per actor stream); it shares the experience branch."""
+        return f"{self.ns}/experience/{check_chunk(algo, 'algo')}/{ACK_LEAF}"
 
     def experience_all(self, algo: str = "*") -> str:
         return f"{self.ns}/experience/{algo}/*"
@@ -141,6 +148,8 @@ def message_for_key(key: str) -> type[m.Message] | None:
         return m.OccupancyGrid
     if len(parts) == 3 and parts[2] in _ROBOT_LEAVES:
         return _ROBOT_LEAVES[parts[2]]
+    if len(parts) == 4 and parts[1] == "experience" and parts[3] == ACK_LEAF:
+        return m.ExperienceAck
     if len(parts) >= 3 and parts[1] in _NS_BRANCHES:
         return _NS_BRANCHES[parts[1]]
     return None

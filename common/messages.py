@@ -176,7 +176,15 @@ class NavStatus(Message):
 
 @dataclass(frozen=True, eq=False)
 class ExperienceBatch(Message):
+    """v2 adds ``stream`` and ``acked`` (at-least-once delivery, DESIGN.md section 7): ``stream`` is
+    drawn at random by each actor process at start (0 = not said, a v1 sender), so (actor, stream,
+    seq) names one batch across actor and trainer restarts; ``acked`` is the highest seq of the
+    stream the actor has seen acknowledged as durable (-1 = none), so a trainer that lacks older
+    batches counts them as lost instead of waiting for them."""
+
     TYPE: ClassVar[str] = "ExperienceBatch"
+    VERSION: ClassVar[int] = 2
+    READS: ClassVar[frozenset[int]] = frozenset({1, 2})
     actor: str
     algo: str
     seq: int
@@ -187,6 +195,8 @@ class ExperienceBatch(Message):
     next_obs: np.ndarray = array("<f4", 2)
     terminated: np.ndarray = array("<u1", 1)
     truncated: np.ndarray = array("<u1", 1)
+    stream: int = added(2, 0)
+    acked: int = added(2, -1)
 
     def __post_init__(self) -> None:
         b = self.rew.shape[0]
@@ -214,6 +224,21 @@ class EpisodeSummary(Message):
     length: int
     outcome: str = choice(*EPISODE_OUTCOMES)
     policy_version: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class ExperienceAck(Message):
+    """The trainer's durable high-water mark of one actor stream, on ``{ns}/experience/{algo}/ack``:
+    every batch of (actor, stream) with seq <= ``durable`` is journaled or checkpointed (-1 = none
+    yet). ``trainer`` names the trainer's session: a new one means it restarted, and the actor resends
+    everything above ``durable`` that it still holds."""
+
+    TYPE: ClassVar[str] = "ExperienceAck"
+    algo: str
+    actor: str
+    stream: int
+    durable: int
+    trainer: str
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,5 +273,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     EpisodeSummary,
     PolicyWeights,
     ResetRequest,
+    ExperienceAck,
 )
 BY_TYPE: dict[str, type[Message]] = {m.TYPE: m for m in ALL_MESSAGES}

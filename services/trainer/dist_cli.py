@@ -113,7 +113,8 @@ def register(app: typer.Typer) -> None:
             print(f"resumed {out}: updates {r['updates']}, policy v{r['version']}, replay {r['replay']}",
                   file=__import__("sys").stderr)
         elif resume:  # compose passes --resume on every start: the first one has nothing to resume
-            logging.getLogger("agv.trainer").warning("--resume: no checkpoint in %s yet; starting fresh", out)
+            logging.getLogger("agv.trainer").warning("--resume: no checkpoint in %s yet; starting fresh "
+                                                     "(from its journal, if it has one)", out)
         out.mkdir(parents=True, exist_ok=True)
         node = TrainerNode(core, opts, keys, out)
         try:
@@ -136,6 +137,12 @@ def register(app: typer.Typer) -> None:
         steps_per_version: Annotated[int, typer.Option(
             help="at most this many steps per actor per new policy version, so actors wait for a slow "
                  "learner (keeps the update-to-data ratio; 0 = free-running)")] = 0,
+        outbox: Annotated[int, typer.Option(help="batches kept until the trainer acknowledges them; when "
+                                                 "full, the actor waits (nothing is dropped)")] = 256,
+        resend_after: Annotated[float, typer.Option(help="seconds without acknowledgements before "
+                                                         "unacknowledged batches are sent again")] = 5.0,
+        drain_timeout: Annotated[float, typer.Option(help="seconds to wait at exit for the last "
+                                                          "acknowledgements")] = 10.0,
         ns: NsOpt = "agv",
         connect: ConnectOpt = None,
         listen: ListenOpt = None,
@@ -149,6 +156,8 @@ def register(app: typer.Typer) -> None:
                 or steps_per_version < 0:
             fail("--n must be 1..64, --steps-per-batch and --total-steps positive, "
                  "--max-steps, --wait-trainer and --steps-per-version >= 0")
+        if not (1 <= outbox <= 100_000) or not (0 < resend_after < 1e6) or not (0 <= drain_timeout < 1e6):
+            fail("--outbox must be 1..100000, --resend-after positive, --drain-timeout >= 0")
         _check_world(world)
         opts = zenoh_options(connect, listen, mode, zenoh_config)
         keys = make_keys(ns)
@@ -166,7 +175,8 @@ def register(app: typer.Typer) -> None:
 
         cfgs = [ActorNodeConfig(algo=algo, name=name, world=world, seed=seed + i, steps_per_batch=steps_per_batch,
                                 max_steps=max_steps, total_steps=total_steps, wait_trainer=wait_trainer,
-                                steps_per_version=steps_per_version, algo_kw=kw)
+                                steps_per_version=steps_per_version, outbox=outbox, resend_after=resend_after,
+                                drain_timeout=drain_timeout, algo_kw=kw)
                 for i, name in enumerate(names)]
         raise typer.Exit(_run_actors(cfgs, opts, keys, log_level))
 

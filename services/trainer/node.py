@@ -3,11 +3,16 @@
 TrainerNode: ``experience/{algo}/*`` and ``episodes/{algo}/*`` (reliable, BLOCK, FIFO: nothing is
 dropped) -> a queue -> its own loop thread -> :class:`TrainerCore` (replay, updates) ->
 PolicyWeights on ``policy/{algo}`` (latched: put + a queryable answering the latest). The
-subscriber workers only enqueue; the updates never run in a handler.
+subscriber workers only enqueue; the updates never run in a handler. With a run folder, every batch
+taken is appended to the journal (journal.py), fsynced every ``journal_sync`` s, and only then
+acknowledged per actor stream on ``experience/{algo}/ack`` (ExperienceAck; again every second for
+every stream, so actors notice a restarted trainer). On start the journal is replayed.
 
 ActorNode: one env + policy (:class:`~services.trainer.actor.Actor`) publishing ExperienceBatch and
 EpisodeSummary; the newest PolicyWeights (fetched at start, then as published) are loaded between
-batches, never while the policy acts. :func:`actor_main` is the entry point of one spawned child.
+batches, never while the policy acts. Published batches stay in a bounded outbox
+(delivery.Outbox) until acknowledged, are resent after a trainer restart, and a full outbox makes
+the actor wait. :func:`actor_main` is the entry point of one spawned child.
 """
 
 from __future__ import annotations
@@ -21,10 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common import codec
 from common.keys import Keys
-from common.messages import EpisodeSummary, ExperienceBatch, PolicyWeights
+from common.messages import EpisodeSummary, ExperienceAck, ExperienceBatch, PolicyWeights
 from common.node import Node, setup_logging
 from common.transport import QoS, ZenohOptions
+from services.trainer.delivery import Outbox
 from services.trainer.service import TrainerCore
 
 log = logging.getLogger("agv.trainer")
@@ -47,13 +54,73 @@ class TrainerNode:
         # weights are big and must arrive whole: reliable + BLOCK like experience
         self.weights_pub = self.node.latched(keys.policy(algo), PolicyWeights, QoS.EXPERIENCE)
         self._exp_prefix = keys.experience_all(algo)[:-1]
-        self.node.subscribe(keys.experience_all(algo), ExperienceBatch, self._enqueue, QoS.EXPERIENCE)
+        self._ack_key = keys.experience_ack(algo)
+        self.ack_pub = self.node.publisher(self._ack_key, ExperienceAck, QoS.COMMAND)
+        self.journal = None
+        self.replayed = {"batches": 0, "duplicates": 0, "episodes": 0, "skipped": 0}
+        if out is not None:
+            self._open_journal(out)
+        # the acks share the experience branch: any type is decoded, the handler sorts them out
+        self.node.subscribe(keys.experience_all(algo), None, self._on_experience, QoS.EXPERIENCE)
         self.node.subscribe(keys.episodes_all(algo), EpisodeSummary, self._enqueue, QoS.EXPERIENCE)
         self._t0 = time.monotonic()
         # (time, received, updates) at the last log line: rates since then, resumed counts excluded
         self._last_log = (self._t0, core.learner.replay.added, core.learner.updates)
 
+    # ---- the journal ---------------------------------------------------------------------------
+    def _open_journal(self, out: Path) -> None:
+        """Open ``out``'s journal and replay what it holds that the checkpoint does not."""
+        from services.trainer.journal import JOURNAL_FILE, Journal
+
+        self.journal = Journal(out / JOURNAL_FILE, self.core.journal_next)
+        found = self.journal.open()
+        if found is None or not found.payloads:
+            if self.journal.generation < self.core.journal_next:
+                self.journal.restart(self.core.journal_next)
+            return
+        if found.generation < self.core.journal_next:  # written before the checkpoint, which holds it
+            self.replayed["skipped"] = len(found.payloads)
+            self.journal.restart(self.core.journal_next)
+            self.log.info("journal: %d records already in the checkpoint", len(found.payloads))
+            return
+        r = self.replayed
+        for payload in found.payloads:
+            try:
+                msg = codec.decode_any(payload)
+            except codec.DecodeError as e:  # our own writes: only a newer build's could fail here
+                self.log.warning("journal: a record that does not decode: %s", e)
+                continue
+            if isinstance(msg, ExperienceBatch):
+                kind = self.core.take(msg)
+                r["batches"] += kind != "duplicate"
+                r["duplicates"] += kind == "duplicate"
+                self.journal.transitions += len(msg.rew)
+            elif isinstance(msg, EpisodeSummary):
+                self.core.add_episode(msg)
+                r["episodes"] += 1
+        self.core.streams.mark_durable()  # on disk already
+        self.log.info("journal: replayed %d batches (%d duplicates) and %d episodes; replay %d", r["batches"],
+                      r["duplicates"], r["episodes"], len(self.core.learner.replay))
+
+    def _sync_and_ack(self, everything: bool) -> None:
+        """Make what was taken durable (fsync), then acknowledge it; ``everything``: every stream."""
+        if self.journal is not None:
+            self.journal.sync()
+        moved = self.core.streams.mark_durable()
+        acks = self.core.streams.acks() if everything else [(a, s, d) for a, s, d in moved if s != 0]
+        algo, me = self.core.cfg.algo, self.node.node_id
+        for actor, stream, durable in acks:
+            self.ack_pub.put(ExperienceAck(algo=algo, actor=actor, stream=stream, durable=durable, trainer=me))
+
     # ---- subscriber workers: hand over, nothing else ------------------------------------------
+    def _on_experience(self, msg: Any, key: str) -> None:
+        if key == self._ack_key:
+            return  # acknowledgements (our own among them)
+        if not isinstance(msg, ExperienceBatch):
+            self.node.stats.rejected(key, codec.DecodeError(f"expected ExperienceBatch, got {msg.TYPE}"))
+            return
+        self._enqueue(msg, key)
+
     def _enqueue(self, msg: Any, key: str) -> None:
         # a full inbox blocks this worker, which backs up zenoh's FIFO and (BLOCK) the actors
         while not self.stop_event.is_set():
@@ -73,9 +140,18 @@ class TrainerNode:
                            algo_config=self.core.parts.config, resumed_updates=self.core.learner.updates)
         next_ck = time.monotonic() + cfg.checkpoint_every if cfg.checkpoint_every > 0 else float("inf")
         next_log = time.monotonic() + cfg.log_every
+        next_sync = next_ack_all = time.monotonic()
+        journal_max = cfg.journal_max or cfg.buffer_size
         try:
             while not self.stop_event.is_set() and not self.core.done:
                 got = self._drain(timeout=0.0 if self.core.credit >= 1 and self.core.learner.ready else 0.05)
+                now = time.monotonic()
+                if now >= next_sync or self.journal is None:
+                    next_sync = now + cfg.journal_sync
+                    everything = now >= next_ack_all
+                    if everything:
+                        next_ack_all = now + 1.0
+                    self._sync_and_ack(everything)
                 ran = self.core.train_turn()
                 if self.core.weights_due():
                     self.weights_pub.put(self.core.weights())
@@ -83,13 +159,15 @@ class TrainerNode:
                 if now >= next_log:
                     next_log = now + cfg.log_every
                     self._report(now)
-                if now >= next_ck and self.out is not None:
-                    next_ck = now + cfg.checkpoint_every
+                if self.out is not None and (now >= next_ck or (self.journal is not None
+                                                                and self.journal.transitions >= journal_max)):
+                    next_ck = now + cfg.checkpoint_every if cfg.checkpoint_every > 0 else float("inf")
                     self.checkpoint()
                 if not got and not ran:
                     time.sleep(0.005)
         finally:
             self._drain(timeout=0.0)
+            self._sync_and_ack(everything=True)
             if self.out is not None:
                 self.checkpoint()
             self._report(time.monotonic())
@@ -107,11 +185,19 @@ class TrainerNode:
 
     def _handle(self, msg: Any) -> None:
         if isinstance(msg, ExperienceBatch):
-            if not self.core.add_experience(msg):
+            kind = self.core.take(msg)
+            if kind == "duplicate":
+                return
+            if self.journal is not None:  # bad ones too: taken, so never asked for again
+                self.journal.append(codec.encode(msg))
+                self.journal.transitions += len(msg.rew)
+            if kind == "bad":
                 self.log.warning("dropped a batch from %s: algo %s obs %s act %s does not fit", msg.actor,
                                  msg.algo, msg.obs.shape, msg.act.shape)
         elif isinstance(msg, EpisodeSummary):
             self.core.add_episode(msg)
+            if self.journal is not None:
+                self.journal.append(codec.encode(msg))
             if self._jl:
                 self._jl.write("episode", actor=msg.actor, episode=msg.episode, ret=msg.ret, steps=msg.length,
                                outcome=msg.outcome, version=msg.policy_version, wall=time.monotonic() - self._t0)
@@ -129,16 +215,22 @@ class TrainerNode:
         self._last_log = (now, s["received"], s["updates"])
         per = " ".join(f"{n}:{a['batches']}b/{a['lost']}lost/v{a['policy_version']}" for n, a in s["actors"].items())
         self.log.info("replay %d updates %d (%d owed, utd %.2f) v%d | %.0f transitions/s %.1f updates/s | "
-                      "lost %d rejected %d | success(100) %.0f%% of %d episodes | %s", s["replay"], s["updates"],
-                      s["owed_updates"], s["utd_effective"], s["version"], tps, ups,
-                      s["lost_batches"], self.rejected(), 100 * s["success_recent"], s["episodes"], per or "no actors yet")
+                      "lost %d duplicates %d rejected %d | success(100) %.0f%% of %d episodes | %s", s["replay"],
+                      s["updates"], s["owed_updates"], s["utd_effective"], s["version"], tps, ups,
+                      s["lost_batches"], s["duplicate_batches"], self.rejected(), 100 * s["success_recent"],
+                      s["episodes"], per or "no actors yet")
         if self._jl:
             self._jl.write("interval", wall=now - self._t0, transitions_per_s=tps, updates_per_s=ups,
                            rejected=self.rejected(), losses=self.core.pop_losses(), **s)
 
     def checkpoint(self) -> None:
         assert self.out is not None
+        if self.journal is not None:
+            self.journal.sync()
+            self.core.journal_next = self.journal.generation + 1  # the checkpoint holds this journal
         self.core.checkpoint(self.out)
+        if self.journal is not None:
+            self.journal.restart(self.core.journal_next)
         self.log.info("checkpoint: %s (updates %d, v%d, replay %d)", self.out, self.core.learner.updates,
                       self.core.learner.version, len(self.core.learner.replay))
 
@@ -147,6 +239,8 @@ class TrainerNode:
 
     def close(self) -> None:
         self.node.close()
+        if self.journal is not None:
+            self.journal.close()
         if self._jl:
             self._jl.close()
 
@@ -186,6 +280,9 @@ class ActorNodeConfig:
                                   # update-to-data ratio (0 = free-running). Applies from version 2 on
                                   # (the learner's first update; v1 is its initial networks).
     sync_timeout: float = 10.0    # ... but never wait longer than this for one version
+    outbox: int = 256             # batches published but not yet acknowledged; full: the actor waits
+    resend_after: float = 5.0     # seconds without ack progress before unacknowledged batches go again
+    drain_timeout: float = 10.0   # seconds to wait at exit for the last batches to be acknowledged
     algo_kw: dict[str, Any] = field(default_factory=dict)
 
 
@@ -215,13 +312,82 @@ class ActorNode:
         self._latest: PolicyWeights | None = None
         self.bad_weights = 0
         self.waits = 0            # times steps_per_version made this actor wait for the learner
+        # at-least-once delivery: this process's stream, its outbox, the acks that came in
+        import secrets
+
+        self.outbox = Outbox(secrets.randbits(62) + 1, cfg.outbox, cfg.resend_after)
+        self._acks: list[tuple[str, int]] = []
+        self.blocked_s = 0.0      # seconds spent waiting on a full outbox
+        self._warned_full = -float("inf")
         # a ring of one (latest wins): an actor only ever wants the newest weights
         self.node.subscribe(keys.policy(cfg.algo), PolicyWeights, self._on_weights, QoS.SENSOR, fetch_latest=True)
+        self.node.subscribe(keys.experience_ack(cfg.algo), ExperienceAck, self._on_ack, QoS.COMMAND)
 
     def _on_weights(self, msg: PolicyWeights, key: str) -> None:
         with self._lock:
             if self._latest is None or msg.version > self._latest.version:
                 self._latest = msg
+
+    def _on_ack(self, msg: ExperienceAck, key: str) -> None:
+        if msg.actor == self.cfg.name and msg.stream == self.outbox.stream:
+            with self._lock:
+                self._acks.append((msg.trainer, msg.durable))
+
+    def _publish(self, b: ExperienceBatch) -> None:
+        b = self.outbox.stamp(b)
+        self.exp.put(b)
+        self.outbox.add(b, time.monotonic())
+
+    def _pump(self) -> None:
+        """Take the acks that came in; resend what a new trainer session (or a stall) calls for."""
+        with self._lock:
+            acks, self._acks = self._acks, []
+        now = time.monotonic()
+        everything = False
+        for trainer, durable in acks:
+            if self.outbox.on_ack(trainer, durable, now):  # a trainer session not seen before
+                everything = True
+                if self.outbox.sessions > 1:
+                    self.log.info("%s: a new trainer session (%s) has up to seq %d; resending %d batches",
+                                  self.cfg.name, trainer, durable, len(self.outbox))
+        for b in self.outbox.due(now, everything):
+            self.exp.put(b)
+
+    def _wait_outbox(self, stop: Any) -> None:
+        """A full outbox: wait for the trainer (stepping on would mean dropping experience)."""
+        if not self.outbox.full():
+            return
+        t0 = time.monotonic()
+        loud = t0 - self._warned_full >= 30.0  # say it once, then at most every 30 s
+        if loud:
+            self._warned_full = t0
+            self.log.warning("%s: outbox full (%d batches, %d transitions not acknowledged); waiting for the "
+                             "trainer (nothing is dropped)", self.cfg.name, len(self.outbox),
+                             self.outbox.transitions())
+        next_say = t0 + 30.0
+        while self.outbox.full() and not self._stopped(stop):
+            time.sleep(0.05)
+            self._pump()
+            if time.monotonic() >= next_say:
+                next_say += 30.0
+                self.log.warning("%s: still waiting for the trainer (%.0f s, %d batches not acknowledged)",
+                                 self.cfg.name, time.monotonic() - t0, len(self.outbox))
+        waited = time.monotonic() - t0
+        self.blocked_s += waited
+        if not self._stopped(stop) and (loud or waited >= 5.0):
+            self.log.info("%s: acknowledged; going on after %.1f s", self.cfg.name, waited)
+
+    def _drain_outbox(self) -> None:
+        """At exit: wait (up to drain_timeout) until every published batch is acknowledged."""
+        end = time.monotonic() + self.cfg.drain_timeout
+        self._pump()
+        while len(self.outbox) and time.monotonic() < end:
+            time.sleep(0.05)
+            self._pump()
+        if len(self.outbox):
+            self.log.warning("%s: %d batches (%d transitions) not acknowledged after %.0f s; the trainer may "
+                             "lack them", self.cfg.name, len(self.outbox), self.outbox.transitions(),
+                             self.cfg.drain_timeout)
 
     def _load_latest(self) -> None:
         with self._lock:
@@ -271,17 +437,23 @@ class ActorNode:
                 self._wait_new_version(version, stop)
             if self.policy.version != version:
                 since_version, version = 0, self.policy.version
+            self._pump()
+            self._wait_outbox(stop)
+            if self._stopped(stop):
+                break
             n = cfg.steps_per_batch if not cfg.max_steps else min(cfg.steps_per_batch, cfg.max_steps - self.actor.steps)
             out = self.actor.run(n)
             since_version += n
             for b in out.batches:
-                self.exp.put(b)
+                self._publish(b)
             for e in out.episodes:
                 self.eps.put(e)
+        self._drain_outbox()
         wall = time.monotonic() - t0
-        self.log.info("%s: %d steps (%.0f/s), %d batches, %d episodes, policy v%d, %d waits for the learner",
-                      cfg.name, self.actor.steps, self.actor.steps / max(wall, 1e-6), self.actor.seq,
-                      self.actor.episode, self.policy.version, self.waits)
+        self.log.info("%s: %d steps (%.0f/s), %d batches, %d episodes, policy v%d, %d waits for the learner; "
+                      "%d resent, %d not acknowledged, %.1f s waiting on a full outbox", cfg.name,
+                      self.actor.steps, self.actor.steps / max(wall, 1e-6), self.actor.seq, self.actor.episode,
+                      self.policy.version, self.waits, self.outbox.resent, len(self.outbox), self.blocked_s)
         return self.actor.steps
 
     def close(self) -> None:

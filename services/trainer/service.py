@@ -4,7 +4,9 @@
 uses: experience and episode summaries go in (from any number of actors), updates are run by the
 update-to-data ratio in bounded turns, and PolicyWeights come out. On top it keeps per-actor
 counters (batches, transitions, lost batches from seq gaps, the newest policy version each actor
-used, episode outcomes) and writes / reads checkpoints.
+used, episode outcomes) and writes / reads checkpoints. Delivery is at least once
+(services/trainer/delivery.py): a resent batch is taken once, by (actor, stream, seq), and that
+table is part of the checkpoint, so the loss counter holds across restarts.
 
 A checkpoint in ``out/`` is four files, never pickle:
 
@@ -13,11 +15,18 @@ A checkpoint in ``out/`` is four files, never pickle:
 - ``replay.safetensors``   the replay's filled part, oldest first (``ReplayBuffer.state_arrays``)
 - ``trainer.json``         counters (updates, policy version, update credit, per-actor totals);
                            written last, so a checkpoint without it is treated as incomplete
+
+The experience side of the state (per-actor totals, the (actor, stream, seq) table, the journal
+generation the checkpoint holds up to) is also in ``replay.safetensors``' metadata, written with the
+replay in one atomic replace: a resume reads it from there, so a trainer killed between two of the
+files never takes a journaled batch twice. Between checkpoints the journal (journal.py) holds what
+came in.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
@@ -27,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from common.messages import EpisodeSummary, ExperienceBatch, PolicyWeights
+from services.trainer.delivery import StreamTable
 
 CHECKPOINT_FILES = ("weights.safetensors", "learner.safetensors", "replay.safetensors", "trainer.json")
 STATE_FILE = "trainer.json"
@@ -48,6 +58,8 @@ class TrainerConfig:
                                   # outrun the learner the update-to-data ratio falls, and the
                                   # learner works on recent data instead of an ever older backlog
     log_every: float = 5.0        # seconds between log lines / interval records
+    journal_sync: float = 0.25    # seconds between journal fsyncs (then the batches are acknowledged)
+    journal_max: int = 0          # transitions in the journal that force a checkpoint (0 = buffer_size)
     total_steps: int = 200_000    # the algorithm's schedules (e.g. ODDPG's floor decay) scale with it
     torch_threads: int = 1        # 0 = torch's default; 1 because OpenMP's spinning threads collapse
                                   # (100x slower measured) when actor processes share the cores
@@ -115,17 +127,29 @@ class TrainerCore:
         self.bad_batches = 0       # decodable but unusable (wrong algo or array widths)
         self.forgiven = 0.0        # updates earned but dropped by max_owed
         self.published_at = -1     # learner.updates when weights were last handed out
+        self.streams = StreamTable()  # (actor, stream) -> seqs taken / durable: dedup and loss counts
+        self.journal_next = 0      # journal generation not yet in the checkpoint resumed from
         self._loss_sums: dict[str, float] = defaultdict(float)
         self._loss_n = 0
 
     # ---- input --------------------------------------------------------------------------------
     def add_experience(self, msg: ExperienceBatch) -> bool:
-        """Into the replay (False: dropped and counted, e.g. another algorithm's widths)."""
+        """Into the replay (False: a duplicate, or dropped and counted, e.g. another algorithm's widths)."""
+        return self.take(msg) == "added"
+
+    def take(self, msg: ExperienceBatch) -> str:
+        """"added" (into the replay), "duplicate" (taken before: dropped, counted) or "bad" (taken,
+        but unusable: counted, never asked for again)."""
+        if not self.streams.offer(msg):
+            return "duplicate"
         if (msg.algo != self.cfg.algo or msg.obs.ndim != 2 or msg.obs.shape[1] != self.obs_dim
                 or msg.act.shape[1] != self.act_dim):
             self.bad_batches += 1
-            return False
-        self.learner.add(msg)  # counts seq gaps per actor
+            return "bad"
+        # straight into the replay: the seq bookkeeping is the stream table's (Learner.add's gap
+        # count cannot tell a resent batch from a lost one)
+        self.learner.replay.add_many(msg.obs, msg.act, msg.rew, msg.next_obs,
+                                     msg.terminated.astype(np.float32), msg.truncated.astype(np.float32))
         t = self.actors[msg.actor]
         t.batches += 1
         t.transitions += len(msg.rew)
@@ -134,7 +158,7 @@ class TrainerCore:
         if self.cfg.max_owed and self.credit > self.cfg.max_owed:
             self.forgiven += self.credit - self.cfg.max_owed
             self.credit = float(self.cfg.max_owed)
-        return True
+        return "added"
 
     def add_episode(self, msg: EpisodeSummary) -> None:
         t = self.actors[msg.actor]
@@ -178,11 +202,12 @@ class TrainerCore:
         return sum(o == "reached" for o in self.recent) / len(self.recent) if self.recent else 0.0
 
     def stats(self) -> dict[str, Any]:
-        lost = self.learner.lost
+        lost = self.streams.lost()
         return {
             "replay": len(self.learner.replay), "received": self.learner.replay.added,
             "updates": self.learner.updates, "version": self.learner.version,
             "lost_batches": sum(lost.values()), "bad_batches": self.bad_batches,
+            "duplicate_batches": self.streams.duplicates,
             "owed_updates": int(self.credit), "forgiven_updates": int(self.forgiven),
             "utd_effective": self.learner.updates / max(1, self.learner.replay.added),
             "success_recent": self.success_rate(), "episodes": sum(t.episodes for t in self.actors.values()),
@@ -213,19 +238,28 @@ class TrainerCore:
                 for k, v in st.items():
                     tensors[f"opt.{name}.{idx}.{k}"] = v.detach().contiguous().cpu()
         _atomic_write(out / "learner.safetensors", torch_save(tensors, metadata={"algo": self.cfg.algo}))
-        _atomic_write(out / "replay.safetensors", np_save(lrn.replay.state_arrays(), metadata={"algo": self.cfg.algo}))
+        experience = self._experience_state()
+        _atomic_write(out / "replay.safetensors", np_save(lrn.replay.state_arrays(), metadata={
+            "algo": self.cfg.algo, "experience": json.dumps(experience, separators=(",", ":"))}))
         state = {
             "algo": self.cfg.algo, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
             "updates": lrn.updates, "version": lrn.version, "credit": self.credit,
-            "agent_updates": int(getattr(agent, "updates", 0)), "received": lrn.replay.added,
-            "lost": dict(lrn.lost), "bad_batches": self.bad_batches, "forgiven": self.forgiven,
+            "agent_updates": int(getattr(agent, "updates", 0)), "forgiven": self.forgiven,
+            **experience,
+            "algo_config": self.parts.config,
+        }
+        _atomic_write(out / STATE_FILE, (json.dumps(state, indent=1, default=str) + "\n").encode())
+
+    def _experience_state(self) -> dict[str, Any]:
+        """What goes with the replay's contents (in its metadata and in trainer.json)."""
+        return {
+            "received": self.learner.replay.added, "lost": self.streams.lost(), "bad_batches": self.bad_batches,
             "recent_outcomes": list(self.recent),
             "actors": {n: {"batches": t.batches, "transitions": t.transitions, "episodes": t.episodes,
                            "policy_version": t.policy_version, "outcomes": dict(t.outcomes)}
                        for n, t in self.actors.items()},
-            "algo_config": self.parts.config,
+            "journal_next": self.journal_next, "delivery": self.streams.to_json(),
         }
-        _atomic_write(out / STATE_FILE, (json.dumps(state, indent=1, default=str) + "\n").encode())
 
     def resume(self, out: Path) -> dict[str, Any]:
         """Load a checkpoint written by :meth:`checkpoint`; ValueError (one line) if it is not one."""
@@ -247,6 +281,7 @@ class TrainerCore:
         try:
             tensors = torch_load(str(out / "learner.safetensors"))
             arrays = np_load(str(out / "replay.safetensors"))
+            experience = _replay_metadata(out / "replay.safetensors")
             agent = _agent(self.parts.rule)
             agent.load_state_tensors({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
             self._load_optimisers(agent, tensors)
@@ -258,15 +293,21 @@ class TrainerCore:
             agent.updates = int(state.get("agent_updates", updates))
         lrn = self.learner
         lrn.updates, lrn.version = updates, version
-        lrn.replay.added = int(state.get("received", len(lrn.replay)))
-        lrn.lost.update({k: int(v) for k, v in state.get("lost", {}).items()})
         self.credit = float(state.get("credit", 0.0))
-        self.bad_batches = int(state.get("bad_batches", 0))
         self.forgiven = float(state.get("forgiven", 0.0))
-        self.recent.extend(str(o) for o in state.get("recent_outcomes", []))
-        for name, t in state.get("actors", {}).items():
+        # the experience side from the replay's own metadata (written with it; older checkpoints:
+        # trainer.json), so counts, dedup table and journal generation match the replay's contents
+        exp = experience if experience is not None else state
+        lrn.replay.added = int(exp.get("received", len(lrn.replay)))
+        self.bad_batches = int(exp.get("bad_batches", 0))
+        self.recent.extend(str(o) for o in exp.get("recent_outcomes", []))
+        for name, t in exp.get("actors", {}).items():
             self.actors[name] = ActorTally(int(t["batches"]), int(t["transitions"]), int(t["episodes"]),
                                            int(t["policy_version"]), defaultdict(int, t["outcomes"]))
+        self.streams.load_json(exp.get("delivery", {}))
+        if "delivery" not in exp:  # a checkpoint from before the stream table: its loss count as is
+            self.streams.forgotten_lost = {k: int(v) for k, v in exp.get("lost", {}).items()}
+        self.journal_next = int(exp.get("journal_next", 0))
         return {"updates": updates, "version": version, "replay": len(lrn.replay)}
 
     @staticmethod
@@ -284,6 +325,15 @@ class TrainerCore:
                 opt.load_state_dict(sd)
 
 
+def _replay_metadata(path: Path) -> dict[str, Any] | None:
+    """The experience state stored in replay.safetensors' metadata (None: an older checkpoint)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "np") as f:
+        meta = f.metadata() or {}
+    return json.loads(meta["experience"]) if "experience" in meta else None
+
+
 def check_out(out: Path, resume: bool) -> bool:
     """Whether to resume from ``out``; ValueError for an --out/--resume combination that would lose
     or misread work.
@@ -291,7 +341,9 @@ def check_out(out: Path, resume: bool) -> bool:
     ``--resume`` on a folder with no checkpoint at all (missing, empty, or a run stopped before its
     first checkpoint) starts fresh and returns False, so a service restarted with the same command
     line (docker compose's ``restart: unless-stopped``) starts once and resumes from then on. Part
-    of a checkpoint is still an error: starting over would overwrite what is left of it.
+    of a checkpoint is still an error: starting over would overwrite what is left of it. Either way
+    the journal in ``out`` (a run killed before its first checkpoint has only that) is replayed by
+    the TrainerNode; without ``--resume`` a journal with records in it is refused like a checkpoint.
     """
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a folder")
@@ -300,10 +352,31 @@ def check_out(out: Path, resume: bool) -> bool:
     if resume and not present:
         return False
     if resume and not has:
+        if _journal_generation(out) == 0:  # the first checkpoint was cut short: its journal has it all
+            logging.getLogger("agv.trainer").warning(
+                "--resume: %s holds an incomplete first checkpoint (%s missing: killed while writing it?); "
+                "starting from its journal", out, STATE_FILE)
+            return False
         raise ValueError(f"--resume: {out} holds no checkpoint ({STATE_FILE} missing)")
     missing = [f for f in CHECKPOINT_FILES if not (out / f).is_file()]
     if resume and missing:
         raise ValueError(f"--resume: {out} holds no complete checkpoint ({', '.join(missing)} missing)")
     if not resume and has:
         raise ValueError(f"{out} already holds a checkpoint: pass --resume to go on, or another --out")
+    if not resume and _journal_has_records(out):
+        raise ValueError(f"{out} holds a journal of experience (a run that stopped before its first "
+                         "checkpoint): pass --resume to go on, or another --out")
     return resume
+
+
+def _journal_generation(out: Path) -> int | None:
+    from services.trainer.journal import JOURNAL_FILE, generation_of
+
+    return generation_of(out / JOURNAL_FILE)
+
+
+def _journal_has_records(out: Path) -> bool:
+    from services.trainer.journal import HEADER, JOURNAL_FILE
+
+    p = out / JOURNAL_FILE
+    return p.is_file() and p.stat().st_size > HEADER.size

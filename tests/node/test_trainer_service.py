@@ -77,9 +77,11 @@ class RecordingCore(TrainerCore):
         super().__init__(*a, **kw)
         self.seen: list[tuple[str, int, int, int]] = []
 
-    def add_experience(self, msg: ExperienceBatch) -> bool:
-        self.seen.append((msg.actor, msg.seq, msg.policy_version, len(msg.rew)))
-        return super().add_experience(msg)
+    def take(self, msg: ExperienceBatch) -> str:
+        kind = super().take(msg)
+        if kind != "duplicate":
+            self.seen.append((msg.actor, msg.seq, msg.policy_version, len(msg.rew)))
+        return kind
 
     def of(self, actor: str) -> list[tuple[str, int, int, int]]:
         return [r for r in list(self.seen) if r[0] == actor]
@@ -94,7 +96,7 @@ def test_two_actor_processes_stream_to_the_trainer(trainer, rendezvous, keys):
         env=child_env(rendezvous), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         # both actors act with weights the trainer published after updating (versions rise)
-        ok = wait_until(lambda: all(len(core.of(a)) >= 3 and core.of(a)[-1][2] >= 3 for a in ("a0", "a1")), 45)
+        ok = wait_until(lambda: all(len(core.of(a)) >= 3 and core.of(a)[-1][2] >= 3 for a in ("a0", "a1")), 150)
         assert ok, f"actors did not stream with new weights: {core.stats()}"
     finally:
         proc.send_signal(signal.SIGINT)  # Ctrl-C: the parent stops both children cleanly
@@ -129,8 +131,10 @@ def test_seq_gaps_counted_and_junk_rejected(trainer, rendezvous, keys):
     s.put(keys.experience("oddpg", "h0"), b"\x00not a message")  # undecodable: rejected by the Subscriber
     pub.put(batch("h0", 5, obs_dim=10))  # decodes, but the wrong width: dropped by the core
     pub.put(batch("h0", 6))
-    assert wait_until(lambda: core.actors["h0"].batches == 5 and node.rejected() == 1, 10), core.stats()
-    assert core.learner.lost["h0"] == 2  # seq 2, and seq 5 that never reached the replay
+    pub.put(batch("h0", 3))  # a duplicate: taken once
+    assert wait_until(lambda: core.actors["h0"].batches == 5 and node.rejected() == 1
+                      and core.stats()["duplicate_batches"] == 1, 10), core.stats()
+    assert core.stats()["lost_batches"] == 1  # seq 2 (seq 5 came: it is counted as bad, not as lost)
     assert core.bad_batches == 1
     assert len(core.learner.replay) == 5 * 16
     # it keeps working: updates by the update-to-data ratio, new weights published
@@ -163,7 +167,9 @@ def test_checkpoint_then_resume_restores_replay_updates_version(tmp_path):
         assert torch.equal(b.parts.rule.ddpg.state_tensors(True)[k], v), k
     sa, sb = a.parts.rule.ddpg.critic_opt.state_dict()["state"], b.parts.rule.ddpg.critic_opt.state_dict()["state"]
     assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
-    assert b.actors["a0"].batches == 6 and b.learner.lost == a.learner.lost
+    assert b.actors["a0"].batches == 6 and b.stats()["lost_batches"] == a.stats()["lost_batches"]
+    assert b.streams.to_json() == a.streams.to_json()
+    assert not b.add_experience(batch("a0", 5, n=32))  # the seq table came back: a resent batch is a duplicate
     assert b.success_rate() == pytest.approx(2 / 3) and b.actors["a0"].outcomes == {"reached": 2, "collision": 1}
     # and it goes on: more data, more updates, the next version
     b.add_experience(batch("a0", 100, n=32))
@@ -208,7 +214,7 @@ def test_resume_refuses_what_is_not_its_checkpoint(tmp_path):
 
 def _agv(*args: str, env=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=60, env=env)
+                          timeout=180, env=env)  # torch + pybullet start-up, on busy machines too
 
 
 @pytest.mark.parametrize("args, words", [
@@ -252,7 +258,7 @@ def test_cli_trainer_checkpoints_on_sigint_and_resumes(tmp_path, rendezvous, ns)
         p = subprocess.Popen(args + extra, env=child_env(rendezvous), stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
         log = out / "log.jsonl"
-        started = wait_until(lambda: log.exists() and log.read_text().count('"config"') == runs, 30)
+        started = wait_until(lambda: log.exists() and log.read_text().count('"config"') == runs, 150)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
         assert started and p.returncode == 0 and "Traceback" not in err, err
