@@ -1,4 +1,9 @@
-"""`agv record`, `agv replay`, `agv export`: MCAP recordings of the wire traffic."""
+"""`agv record`, `agv replay`, `agv export`: MCAP recordings of the wire traffic.
+
+A torn recording (its recorder was killed) reads with a warning; a corrupted one (chunks whose CRC
+fails) with a warning and a count of what was skipped, and the command then exits 1, or 0 with
+``--allow-partial``. ``agv record --recover IN OUT`` writes what can be read of IN as a finished file.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +28,22 @@ from services.cliutil import (
     zenoh_options,
 )
 
+AllowPartialOpt = Annotated[bool, typer.Option("--allow-partial", help="exit 0 even when chunks of a corrupted "
+                                                                     "recording had to be skipped")]
+
+
+def _warn(report) -> None:
+    for line in report.warnings():
+        print(line, file=sys.stderr, flush=True)
+
+
+def _partial_exit(report, allow_partial: bool) -> None:
+    """Exit 1 after the work when a corrupted file lost messages, unless --allow-partial."""
+    if report.corrupt and not allow_partial:
+        print(f"error: {report.path}: parts of the recording were skipped (--allow-partial accepts that)",
+              file=sys.stderr)
+        raise typer.Exit(1)
+
 
 def record(
     out: Annotated[str | None, typer.Option("--out", "-o", help="MCAP file (default recording-<time>.mcap)")] = None,
@@ -31,8 +52,16 @@ def record(
     ns: NsOpt = DEFAULT_NS,
     connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
     log_level: LogOpt = "WARNING",
+    recover: Annotated[tuple[str, str] | None, typer.Option(
+        "--recover", metavar="IN OUT", help="write what can be read of a torn or corrupted recording IN "
+                                            "to OUT as a finished file, and exit")] = None,
+    allow_partial: AllowPartialOpt = False,
 ) -> None:
-    """Record every valid message under --keys to an MCAP file (Ctrl-C finishes the file)."""
+    """Record every valid message under --keys to an MCAP file (Ctrl-C finishes the file; a kill loses
+    at most about a second)."""
+    if recover is not None:
+        _recover(*recover, allow_partial)
+        return
     from services.recorder.node import RecorderNode
 
     setup_logging(log_level)
@@ -56,6 +85,27 @@ def record(
     print(node.stop(), file=sys.stderr, flush=True)
 
 
+def _recover(src: str, dst: str, allow_partial: bool) -> None:
+    import os
+
+    from services.recorder.core import RecordingError, recover
+
+    if os.path.abspath(src) == os.path.abspath(dst):
+        fail("--recover IN OUT: OUT must be another file than IN")
+    try:
+        report, rec = recover(src, dst)
+    except RecordingError as e:
+        fail(str(e))
+    except OSError as e:
+        fail(f"{dst}: cannot write: {e.strerror or e}")
+    _warn(report)
+    bad = sum(rec.rejected.values())
+    print(f"recovered {sum(rec.recorded.values())} messages on {len(rec.recorded)} keys ({report.span_s:.1f} s) "
+          f"from {src} to {dst}" + (f"; {bad} payloads that do not decode left out" if bad else ""),
+          file=sys.stderr)
+    _partial_exit(report, allow_partial)
+
+
 def replay(
     path: Annotated[str, typer.Argument(help="an MCAP file written by `agv record`")],
     rate: Annotated[float, typer.Option(help="speed factor (2.0 = twice as fast)")] = 1.0,
@@ -65,18 +115,20 @@ def replay(
     ns: NsOpt = DEFAULT_NS,
     connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
     log_level: LogOpt = "WARNING",
+    allow_partial: AllowPartialOpt = False,
 ) -> None:
     """Republish a recording on its original keys with its original timing (scaled by --rate)."""
-    from services.recorder.core import RecordingError, read_recording
+    from services.recorder.core import RecordingError, read_recording_report
     from services.recorder.node import ReplayNode
 
     setup_logging(log_level)
     if not (rate > 0 and rate < float("inf")):
         fail(f"--rate must be a positive number, not {rate}")
     try:
-        records = read_recording(path, keys_expr or ())
+        records, report = read_recording_report(path, keys_expr or ())
     except RecordingError as e:
         fail(str(e))
+    _warn(report)
     if not records:
         fail(f"{path}: no messages" + (f" on {', '.join(keys_expr)}" if keys_expr else ""))
     span = (records[-1].log_time_ns - records[0].log_time_ns) / 1e9
@@ -93,6 +145,7 @@ def replay(
         node.close()
     if sent >= 0:
         print(f"replayed {sent} messages", file=sys.stderr)
+    _partial_exit(report, allow_partial)
 
 
 @contextmanager
@@ -132,17 +185,21 @@ def _replay_progress(node, total: int, span: float, rate: float, loop: bool):
 def export(
     path: Annotated[str, typer.Argument(help="an MCAP file written by `agv record`")],
     foxglove: Annotated[str, typer.Option("--foxglove", help="output MCAP with JSON + Foxglove schemas")],
+    allow_partial: AllowPartialOpt = False,
 ) -> None:
     """Re-encode a recording for Foxglove (LaserScan, Grid, poses, transforms; the rest as JSON)."""
     from rich.console import Console
     from rich.table import Table
 
-    from services.recorder.core import RecordingError, export_foxglove
+    from services.recorder.core import RecordingError, export_records, read_recording_report
 
     try:
-        counts = export_foxglove(path, foxglove)
+        records, report = read_recording_report(path)
     except RecordingError as e:
         fail(str(e))
+    _warn(report)
+    try:
+        counts = export_records(records, foxglove)
     except OSError as e:
         fail(f"{foxglove}: cannot write: {e.strerror or e}")
     t = Table(title=f"{foxglove} (open in Foxglove)")
@@ -151,6 +208,7 @@ def export(
     for topic, n in sorted(counts.items()):
         t.add_row(topic, str(n))
     Console(stderr=True).print(t)
+    _partial_exit(report, allow_partial)
 
 
 def register(app: typer.Typer) -> None:

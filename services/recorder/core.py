@@ -8,6 +8,12 @@ tool can list what a file holds. ``log_time`` is the receive time (ns since the 
 
 ``export_foxglove`` re-encodes a recording as JSON messages with Foxglove's well-known schemas, so
 Foxglove opens it in its 3D and plot panels (see ``deploy/README.md`` for the mapping).
+
+A SIGKILLed recorder loses at most about a second: chunks are at most ``CHUNK_SIZE`` and the writer
+closes the chunk in progress, flushes and fsyncs at least every ``FLUSH_PERIOD`` s. Reading goes
+through :mod:`services.recorder.salvage`, record by record, so a torn file (no summary) reads up to
+its last whole chunk and a corrupted one reads every chunk whose CRC holds; :class:`ReadReport` says
+what was missing, and :func:`recover` writes what was read as a finished file.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import base64
 import dataclasses
 import json
 import math
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -23,17 +30,18 @@ from dataclasses import dataclass
 from typing import IO, Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from common import codec
 from common.keys import message_for_key
 from common.messages import BY_TYPE, LaserScan, Message, OccupancyGrid, Odometry, Path
+from services.recorder import salvage
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 PROFILE = "agvnav"
+CHUNK_SIZE = 256 * 1024   # bytes: a chunk closes at this size ...
+FLUSH_PERIOD = 0.5        # ... or this many seconds after the last flush, whichever comes first
 
 
 class RecordingError(ValueError):
@@ -87,12 +95,25 @@ def validate(key: str, payload: bytes) -> Message:
 
 
 class McapRecorder:
-    """Writes valid samples to an MCAP file; invalid ones are counted per key and dropped."""
+    """Writes valid samples to an MCAP file; invalid ones are counted per key and dropped.
 
-    def __init__(self, out: str | IO[bytes]) -> None:
+    ``maybe_flush()`` (the writer thread calls it after every sample and when idle) closes the chunk
+    in progress and flushes it to disk every ``flush_period`` s, so a killed recorder loses at most
+    that much; each channel is also described in a metadata record outside any chunk, so a reader
+    still knows a channel whose first chunk was lost."""
+
+    def __init__(self, out: str | IO[bytes], flush_period: float = FLUSH_PERIOD,
+                 chunk_size: int = CHUNK_SIZE, clock: Callable[[], float] = time.monotonic) -> None:
+        self._file: IO[bytes] | None = open(out, "wb") if isinstance(out, str) else None
+        stream = self._file if self._file is not None else out
+        self._stream = stream
         # no compression: zstd/lz4 are optional extras of the mcap package and not installed
-        self._writer = Writer(out, compression=CompressionType.NONE)
+        self._writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.NONE)
         self._writer.start(profile=PROFILE, library="agvnav-recorder")
+        self.flush_period, self._clock = float(flush_period), clock
+        self._last_flush = clock()
+        self._unflushed = 0
+        self.flushes = 0
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: Counter[str] = Counter()
@@ -109,6 +130,9 @@ class McapRecorder:
                 self._schemas[msg_type] = sid
             cid = self._writer.register_channel(key, MESSAGE_ENCODING, sid, {"type": msg_type})
             self._channels[key] = cid
+            self._writer.add_metadata(salvage.CHANNEL_METADATA, {
+                "id": str(cid), "topic": key, "type": msg_type, "encoding": MESSAGE_ENCODING,
+                "crc": str(salvage.channel_metadata_crc(cid, key, msg_type, MESSAGE_ENCODING))})
         return cid
 
     def add(self, key: str, payload: bytes, log_time_ns: int) -> Message:
@@ -118,21 +142,47 @@ class McapRecorder:
         except codec.DecodeError:
             self.rejected[key] += 1
             raise
-        cid = self._channel(key, msg.TYPE)
-        self._writer.add_message(cid, log_time=log_time_ns, data=bytes(payload),
-                                 publish_time=publish_time_ns(msg, log_time_ns), sequence=self._seq[key])
-        self._seq[key] += 1
-        self.recorded[key] += 1
+        self.add_decoded(key, msg, payload, log_time_ns, publish_time_ns(msg, log_time_ns))
         return msg
 
-    def close(self) -> None:
+    def add_decoded(self, key: str, msg: Message, payload: bytes, log_time_ns: int, publish_ns: int) -> None:
+        cid = self._channel(key, msg.TYPE)
+        self._writer.add_message(cid, log_time=log_time_ns, data=bytes(payload), publish_time=publish_ns,
+                                 sequence=self._seq[key])
+        self._seq[key] += 1
+        self.recorded[key] += 1
+        self._unflushed += 1
+        self.maybe_flush()
+
+    def maybe_flush(self) -> None:
+        """Flush if ``flush_period`` has passed since the last flush and something is waiting."""
+        if self._unflushed and not self._closed and self._clock() - self._last_flush >= self.flush_period:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and put it on disk (flush + fsync)."""
+        self._writer.flush()
+        fileno = getattr(self._stream, "fileno", None)
+        if fileno is not None:
+            try:
+                os.fsync(fileno())
+            except (OSError, ValueError):  # not a real file (BytesIO), or closed
+                pass
+        self._last_flush = self._clock()
+        self._unflushed = 0
+        self.flushes += 1
+
+    def close(self, metadata: dict[str, str] | None = None) -> None:
         """Write the summary section (statistics, indexes); the file is complete after this."""
         if self._closed:
             return
         self._closed = True
         self._writer.add_metadata("recorder", {
-            "recorded": json.dumps(dict(self.recorded)), "rejected": json.dumps(dict(self.rejected))})
+            "recorded": json.dumps(dict(self.recorded)), "rejected": json.dumps(dict(self.rejected)),
+            **(metadata or {})})
         self._writer.finish()
+        if self._file is not None:
+            self._file.close()
 
     def summary_line(self) -> str:
         parts = [f"{k}={n}" for k, n in sorted(self.recorded.items())]
@@ -169,27 +219,109 @@ def _match(pat: list[str], key: list[str]) -> bool:
     return (head == "*" or head == key[0]) and _match(pat[1:], key[1:])
 
 
+@dataclass(frozen=True)
+class ReadReport:
+    """What reading a recording found wrong with it (nothing, for a finished and intact file)."""
+
+    path: str
+    messages: int
+    finished: bool
+    torn_bytes: int = 0
+    bad_chunks: int = 0
+    skipped_messages: int = 0
+    unreadable_bytes: int = 0
+    no_channel: int = 0
+    span_s: float = 0.0
+    problems: tuple[str, ...] = ()
+    exact: bool = False   # skipped_messages is exact (the summary's statistics held), not a lower bound
+
+    @property
+    def torn(self) -> bool:
+        return not self.finished
+
+    @property
+    def corrupt(self) -> bool:
+        return bool(self.bad_chunks or self.skipped_messages or self.unreadable_bytes or self.no_channel)
+
+    def warnings(self) -> list[str]:
+        """One line per problem (torn, corrupted), for stderr; empty for a good file."""
+        out = []
+        if self.torn:
+            out.append(f"warning: {self.path} is torn (not finished: was its recorder killed?): read "
+                       f"{self.messages} messages, {self.span_s:.1f} s"
+                       + (f"; {self.torn_bytes} bytes at the end cut short" if self.torn_bytes else ""))
+        if self.corrupt:
+            n = f"{self.skipped_messages}" if self.exact else f"at least {self.skipped_messages}"
+            parts = [f"{n} messages in {self.bad_chunks} bad chunks" if self.bad_chunks else f"{n} messages"]
+            if self.unreadable_bytes:
+                parts.append(f"{self.unreadable_bytes} unreadable bytes")
+            if self.no_channel:
+                parts.append(f"{self.no_channel} messages of an unknown channel")
+            out.append(f"warning: {self.path} is corrupted: skipped {', '.join(parts)}; read {self.messages} "
+                       "messages whose chunks check out")
+        return out
+
+
 def read_recording(path: str, patterns: Iterable[str] = ()) -> list[Recorded]:
-    """Every message of a recording in log-time order, optionally only keys matching ``patterns``."""
+    """Every readable message of a recording in log-time order, optionally only keys matching
+    ``patterns`` (torn or corrupted files: what can be read; see :func:`read_recording_report`)."""
+    return read_recording_report(path, patterns)[0]
+
+
+def read_recording_report(path: str, patterns: Iterable[str] = ()) -> tuple[list[Recorded], ReadReport]:
+    """:func:`read_recording` plus what was wrong with the file. RecordingError: no file, or nothing
+    in it is MCAP."""
+    records, report, _ = _read(path, patterns)
+    return records, report
+
+
+def _read(path: str, patterns: Iterable[str] = ()) -> tuple[list[Recorded], ReadReport, salvage.Scan]:
     patterns = list(patterns)
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f)
-            out = []
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
-                if patterns and not any(key_matches(p, channel.topic) for p in patterns):
-                    continue
-                out.append(Recorded(channel.topic, schema.name if schema else "", bytes(message.data),
-                                    message.log_time, message.publish_time))
-            return out
+            data = f.read()
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise RecordingError(f"{path}: is a directory") from None
-    except (McapError, ValueError, EOFError, KeyError, OSError) as e:  # mcap raises several kinds
-        raise RecordingError(f"{path}: not a readable MCAP recording ({type(e).__name__}: {e})") from None
-    except Exception as e:  # a truncated file surfaces as struct.error and friends
-        raise RecordingError(f"{path}: not a readable MCAP recording ({type(e).__name__})") from None
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot read: {e.strerror or e}") from None
+    sc = salvage.scan(data)
+    if not data.startswith(salvage.MAGIC) and not sc.messages:
+        raise RecordingError(f"{path}: not a readable MCAP recording (no MCAP magic, no readable chunk)")
+    out = []
+    for msg in sorted(sc.messages, key=lambda m: m.log_time_ns):  # stable: file order within a time
+        ch = sc.channels[msg.channel_id]
+        if patterns and not any(key_matches(p, ch.topic) for p in patterns):
+            continue
+        out.append(Recorded(ch.topic, ch.schema_name, msg.data, msg.log_time_ns, msg.publish_time_ns))
+    times = [m.log_time_ns for m in sc.messages]
+    span = (max(times) - min(times)) / 1e9 if times else 0.0
+    report = ReadReport(path, len(sc.messages), sc.finished, sc.torn_bytes, sc.bad_chunks, sc.skipped_messages,
+                        sc.unreadable_bytes, sc.no_channel, span, tuple(sc.problems), sc.stats_messages is not None)
+    return out, report, sc
+
+
+def recover(src: str, dst: str) -> tuple[ReadReport, McapRecorder]:
+    """Write what can be read of ``src`` (torn or corrupted) to ``dst`` as a finished recording:
+    the same keys, payloads, log and publish times, in file order. Payloads that do not decode as
+    their key's type are counted in the recorder's ``rejected`` and left out."""
+    _, report, sc = _read(src)
+    rec = McapRecorder(dst, flush_period=float("inf"), chunk_size=1024 * 1024)
+    try:
+        for msg in sc.messages:
+            key = sc.channels[msg.channel_id].topic
+            try:
+                decoded = validate(key, msg.data)
+            except codec.DecodeError:
+                rec.rejected[key] += 1
+                continue
+            rec.add_decoded(key, decoded, msg.data, msg.log_time_ns, msg.publish_time_ns)
+    finally:
+        rec.close({"recovered_from": os.path.basename(src), "finished": str(report.finished).lower(),
+                   "torn_bytes": str(report.torn_bytes), "bad_chunks": str(report.bad_chunks),
+                   "skipped_messages": str(report.skipped_messages)})
+    return report, rec
 
 
 # ---------------------------------------------------------------------------- replay timing
@@ -353,7 +485,11 @@ def plain_schema(msg_type: str) -> dict[str, Any]:
 def export_foxglove(src: str, dst: str | IO[bytes]) -> Counter[str]:
     """Re-encode a recording as JSON + jsonschema for Foxglove; returns messages per output topic.
     Recorded payloads that no longer decode (a newer version) are skipped."""
-    records = read_recording(src)
+    return export_records(read_recording(src), dst)
+
+
+def export_records(records: list[Recorded], dst: str | IO[bytes]) -> Counter[str]:
+    """:func:`export_foxglove` of records already read."""
     writer = Writer(dst, compression=CompressionType.NONE)
     writer.start(profile="", library="agvnav-export")
     schemas: dict[str, int] = {}

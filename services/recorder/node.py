@@ -1,5 +1,6 @@
-"""Zenoh adapters of the recorder: ``RecorderNode`` (subscribe raw -> McapRecorder) and
-``ReplayNode`` (recorded bytes -> publishers on their keys)."""
+"""Zenoh adapters of the recorder: ``RecorderNode`` (subscribe raw -> McapRecorder, flushed to disk
+at least every ``FLUSH_PERIOD`` s by its writer thread) and ``ReplayNode`` (recorded bytes ->
+publishers on their keys)."""
 
 from __future__ import annotations
 
@@ -53,10 +54,11 @@ class RecorderNode:
 
     def _drain(self) -> None:
         while True:
-            item = self._fifo.get(timeout=0.5)
+            item = self._fifo.get(timeout=0.1)
             if item is None:
                 if self._fifo.closed:
                     return
+                self.recorder.maybe_flush()  # idle: what came last still reaches the disk in time
                 continue
             key, payload, t_ns = item
             self.node.stats.received(key)

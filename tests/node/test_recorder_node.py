@@ -153,3 +153,97 @@ def test_replay_bad_file_exits_2(tmp_path):
     res = subprocess.run([*AGV, "export", str(junk), "--foxglove", str(tmp_path / "o.mcap")],
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------- SIGKILL, torn and corrupted files
+
+
+def test_sigkilled_recorder_loses_at_most_a_second_and_recovers(rendezvous, keys, tmp_path):
+    """Issue 16: a SIGKILL lost a whole 20 s recording and `agv replay` could not read the torn file."""
+    torn, fixed = tmp_path / "torn.mcap", tmp_path / "fixed.mcap"
+    session = open_session(ZenohOptions(listen=(rendezvous,)))
+    sent: list[tuple[int, str, bytes]] = []  # (wall time ns at the put, key, payload)
+    try:
+        rec = subprocess.Popen([*AGV, "record", "--out", str(torn), "--ns", keys.ns],
+                               env=child_env(rendezvous), stderr=subprocess.PIPE, text=True)
+        pubs = {k: session.declare_publisher(k, reliability=zenoh.Reliability.RELIABLE,
+                                             congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (keys.odom, keys.laser_scan)}
+        wait_matching(pubs.values(), timeout=120.0)  # start-up under load can take long
+        t0 = time.monotonic()
+        i = 0
+        while time.monotonic() - t0 < 3.0:  # a few seconds of 20 Hz odometry and 10 Hz scans
+            msgs = [(keys.odom, m.Odometry(0.05 * i, 0.01 * i, 0.0, 0.0, 0.2, 0.0))]
+            if i % 2 == 0:
+                msgs.append((keys.laser_scan, m.LaserScan(0.05 * i, i, -1.5, 1.5, 0.01, 0.1, 10.0,
+                                                          np.full(301, 1.0 + i % 7, "<f4"))))
+            for k, msg in msgs:
+                payload = codec.encode(msg)
+                pubs[k].put(payload)
+                sent.append((time.time_ns(), k, payload))
+            i += 1
+            time.sleep(0.05)
+        rec.send_signal(signal.SIGKILL)
+        t_kill = time.time_ns()
+        rec.wait(10)
+    finally:
+        session.close()
+    records, report = core.read_recording_report(str(torn))
+    assert report.torn and not report.corrupt, report
+    gap = (t_kill - records[-1].log_time_ns) / 1e9
+    assert 0 <= gap <= 1.0, f"the last message recorded is {gap:.2f} s before the kill"
+    got = {(r.key, r.payload) for r in records}
+    early = [(k, p) for t, k, p in sent if t < t_kill - 1_000_000_000]
+    assert early and all(x in got for x in early)  # everything older than a second survived
+
+    # --recover writes a finished file with the same messages; replay reads the torn one with a warning
+    res = subprocess.run([*AGV, "record", "--recover", str(torn), str(fixed)], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "is torn" in res.stderr and f"recovered {len(records)} messages on 2 keys" in res.stderr
+    with open(fixed, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == len(records)
+        assert [bytes(msg.data) for _, _, msg in reader.iter_messages(log_time_order=True)] == \
+            [r.payload for r in records]
+    res = subprocess.run([*AGV, "replay", str(torn), "--rate", "50", "--wait", "0", "--ns", keys.ns],
+                         env=child_env(rendezvous), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "warning:" in res.stderr and "is torn" in res.stderr and f"replayed {len(records)} messages" in res.stderr
+
+
+def test_corrupted_recording_warns_counts_and_exits_1(rendezvous, keys, tmp_path):
+    """Issue 16: 2,000 flipped bytes replayed 159 of 465 messages with rc 0 and no warning."""
+    src, bad = tmp_path / "good.mcap", tmp_path / "bad.mcap"
+    t = [0.0]
+    rec = core.McapRecorder(str(src), flush_period=0.5, clock=lambda: t[0])
+    blob = np.random.default_rng(1).bytes(1 << 20)
+    for i in range(465):  # 460 small messages, 5 large ones (policy weights, as a trainer sends)
+        t[0] = 0.1 * i
+        msg = (m.PolicyWeights("oddpg", i, "safetensors", blob) if i % 93 == 0
+               else m.Odometry(0.1 * i, 0.01 * i, 0.0, 0.0, 0.2, 0.0))
+        key = keys.policy("oddpg") if i % 93 == 0 else keys.odom
+        rec.add(key, codec.encode(msg), 1_000_000_000 + 100_000_000 * i)
+    rec.close()
+    data = bytearray(src.read_bytes())
+    for pos in np.random.default_rng(2).choice(np.arange(8, len(data) - 8), 2000, replace=False):
+        data[pos] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    _, report = core.read_recording_report(str(bad))
+    assert 0 < report.messages < 465 and report.skipped_messages > 0
+
+    env = child_env(rendezvous)
+    runs = {
+        "replay": [*AGV, "replay", str(bad), "--rate", "1000", "--wait", "0", "--ns", keys.ns],
+        "partial": [*AGV, "replay", str(bad), "--rate", "1000", "--wait", "0", "--ns", keys.ns, "--allow-partial"],
+        "export": [*AGV, "export", str(bad), "--foxglove", str(tmp_path / "fox.mcap")],
+    }
+    procs = {k: subprocess.Popen(v, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for k, v in runs.items()}  # at once: start-up is the slow part
+    res = {k: (p.wait(180), p.stderr.read()) for k, p in procs.items()}
+    warning = [w for w in report.warnings() if "is corrupted: skipped" in w][0]  # with the count
+    for k, (rc, err) in res.items():
+        assert rc == (0 if k == "partial" else 1), (k, err)
+        assert warning in err and "Traceback" not in err, (k, err)
+    assert f"replayed {report.messages} messages" in res["partial"][1]
+    assert "--allow-partial" in res["replay"][1].strip().splitlines()[-1]

@@ -34,6 +34,7 @@ def one_of_each() -> list[tuple[str, m.Message]]:
         ("agv/episodes/oddpg/a0", m.EpisodeSummary("a0", "oddpg", 3, 12.5, 200, "reached", 2)),
         ("agv/policy/oddpg", m.PolicyWeights("oddpg", 2, "safetensors", b"\x00\x01weights")),
         ("agv/r0/sim/reset", m.ResetRequest(5)),
+        ("agv/experience/oddpg/ack", m.ExperienceAck("oddpg", "a0", 12345, 4, "trainer-1")),
     ]
 
 
@@ -88,7 +89,7 @@ def test_bad_files_raise_recording_error(tmp_path):
     junk.write_bytes(b"this is not mcap at all" * 10)
     with pytest.raises(core.RecordingError, match="not a readable MCAP"):
         core.read_recording(str(junk))
-    # a file cut in the middle (a recorder killed with SIGKILL) is refused, not half-read silently
+    # a file cut in the middle (a recorder killed with SIGKILL) is read up to the cut, and says so
     full = tmp_path / "full.mcap"
     rec = core.McapRecorder(str(full))
     for i in range(50):
@@ -96,8 +97,8 @@ def test_bad_files_raise_recording_error(tmp_path):
     rec.close()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(full.read_bytes()[:200])
-    with pytest.raises(core.RecordingError):
-        core.read_recording(str(cut))
+    records, report = core.read_recording_report(str(cut))
+    assert records == [] and report.torn and not report.corrupt and "is torn" in report.warnings()[0]
 
 
 @pytest.mark.parametrize("pattern,key,ok", [
@@ -211,3 +212,108 @@ def test_foxglove_export(tmp_path):
     name, _, _, status = out["agv/r0/nav_status"]
     assert name == "NavStatus" and status["state"] == "driving"
     assert out["agv/policy/oddpg"][3]["blob"] == base64.b64encode(b"\x00\x01weights").decode()
+
+
+# ---------------------------------------------------------------------------- torn and corrupted files
+
+
+class StepClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def odom_payload(i: int) -> bytes:
+    return codec.encode(m.Odometry(0.05 * i, 0.01 * i, 0.0, 0.0, 0.2, 0.0))
+
+
+def test_a_killed_recorder_loses_at_most_one_flush_period(tmp_path):
+    path = tmp_path / "live.mcap"
+    clock = StepClock()
+    rec = core.McapRecorder(str(path), flush_period=0.5, clock=clock)
+    for i in range(100):  # 20 Hz for 5 s, never closed: as a SIGKILL leaves it
+        clock.t = 0.05 * i
+        rec.add("agv/r0/odom", odom_payload(i), 1_000_000_000 + 50_000_000 * i)
+        rec.add("agv/r0/cmd_vel", codec.encode(m.Twist(0.05 * i, 0.2, 0.0)), 1_000_000_000 + 50_000_000 * i)
+    records, report = core.read_recording_report(str(path))  # the file as it is on disk now
+    assert report.torn and not report.corrupt and rec.flushes >= 9
+    last = max(r.log_time_ns for r in records)
+    assert (1_000_000_000 + 50_000_000 * 99 - last) / 1e9 <= 0.5
+    assert {r.key for r in records} == {"agv/r0/odom", "agv/r0/cmd_vel"}
+    odom = [r.payload for r in records if r.key == "agv/r0/odom"]
+    assert odom == [odom_payload(i) for i in range(len(odom))]  # a prefix, in order, nothing skipped
+    # cut anywhere: what is whole reads, the rest is the torn tail
+    data = path.read_bytes()
+    for cut in (len(data) - 1, len(data) // 2, len(data) // 3 + 7, 9):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        got, rep = core.read_recording_report(str(tmp_path / "cut.mcap"))
+        assert rep.torn and not rep.corrupt and len(got) <= len(records)
+        assert [r.payload for r in got] == [r.payload for r in records[:len(got)]]
+
+
+def test_recover_writes_a_finished_file(tmp_path):
+    path = tmp_path / "torn.mcap"
+    clock = StepClock()
+    rec = core.McapRecorder(str(path), flush_period=0.5, clock=clock)
+    samples = one_of_each()
+    for i, (key, msg) in enumerate(samples * 3):
+        clock.t = 0.3 * i
+        rec.add(key, codec.encode(msg), 2_000_000_000 + i)
+    torn, report = core.read_recording_report(str(path))
+    assert report.torn and len(torn) > len(samples)
+    fixed = tmp_path / "fixed.mcap"
+    report, out = core.recover(str(path), str(fixed))
+    assert sum(out.recorded.values()) == len(torn) and not out.rejected
+    back, rep2 = core.read_recording_report(str(fixed))
+    assert rep2.finished and not rep2.torn and not rep2.corrupt and rep2.warnings() == []
+    assert [(r.key, r.payload, r.log_time_ns, r.publish_time_ns) for r in back] == \
+        [(r.key, r.payload, r.log_time_ns, r.publish_time_ns) for r in torn]
+    with open(fixed, "rb") as f:  # and any MCAP tool reads it, summary and all
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == len(torn)
+        assert sum(1 for _ in reader.iter_messages()) == len(torn)
+
+
+def test_corrupted_file_skips_bad_chunks_and_counts_them(tmp_path):
+    path = tmp_path / "good.mcap"
+    clock = StepClock()
+    rec = core.McapRecorder(str(path), flush_period=0.5, clock=clock)
+    n = 465
+    for i in range(n):
+        clock.t = 0.1 * i
+        rec.add("agv/r0/odom", odom_payload(i), 1_000_000_000 + 100_000_000 * i)
+    rec.close()
+    good = {odom_payload(i) for i in range(n)}
+    clean = path.read_bytes()
+    bad = tmp_path / "bad.mcap"
+    # 2,000 flipped bytes anywhere: nearly every chunk fails its CRC; what is read is genuine
+    data = bytearray(clean)
+    rng = np.random.default_rng(0)
+    for pos in rng.choice(np.arange(8, len(data) - 8), 2000, replace=False):
+        data[pos] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    records, report = core.read_recording_report(str(bad))
+    assert report.corrupt and report.bad_chunks > 0 and report.skipped_messages > 0
+    assert report.messages + report.skipped_messages <= n
+    assert all(r.payload in good for r in records)
+    assert any("is corrupted: skipped" in w for w in report.warnings())
+    # a few flipped bytes in the data section: the summary holds, so the count is exact
+    data = bytearray(clean)
+    data_end = clean.rindex(b"\x0f" + (4).to_bytes(8, "little"))
+    for pos in rng.choice(np.arange(200, data_end), 12, replace=False):
+        data[pos] ^= 0x5A
+    bad.write_bytes(bytes(data))
+    records, report = core.read_recording_report(str(bad))
+    assert report.corrupt and report.exact and report.messages + report.skipped_messages == n
+    assert 0 < len(records) < n and all(r.payload in good for r in records)
+    assert f"skipped {report.skipped_messages} messages" in report.warnings()[0]
+    # one flipped byte in the first chunk (which defines the channel): the rest keeps its key
+    data = bytearray(clean)
+    first_chunk = data.index(b"\x06", 8 + 50)
+    data[first_chunk + 9 + 60] ^= 0x01
+    bad.write_bytes(bytes(data))
+    records, report = core.read_recording_report(str(bad))
+    assert report.bad_chunks == 1 and 0 < report.skipped_messages < 20 and report.exact
+    assert report.messages + report.skipped_messages == n and {r.key for r in records} == {"agv/r0/odom"}
