@@ -45,10 +45,11 @@ def _algo_kw(algo: str, hidden: str) -> dict:
 
 
 def _check_world(world: str) -> None:
-    from services.sim.world import WORLDS_DIR  # light: no pybullet
+    # the one check of every training command (light: no pybullet): names, paths, gen: worlds, and
+    # the benchmark's seeds refused (actors train)
+    from services.trainer.cli import _check_world as check
 
-    if not (Path(world).is_file() or (WORLDS_DIR / f"{world}.toml").is_file()):
-        fail(f"{world}: no such world (name in services/sim/worlds or a TOML path)")
+    check(world)
 
 
 def register(app: typer.Typer) -> None:
