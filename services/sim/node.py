@@ -1,7 +1,8 @@
 """The sim node: a thin zenoh adapter around :class:`SimRunner` (DESIGN.md sections 2-4).
 
 Per robot it publishes ``odom`` (20 Hz sim time) and ``laser_scan`` (10 Hz), both QoS.SENSOR,
-applies ``cmd_vel`` and answers ``sim/reset``; the namespace gets the latched ``map``.
+applies ``cmd_vel`` and answers ``sim/reset``; the namespace gets the latched ``map``. With odometry
+noise on (OdomNoiseConfig), ``odom`` drifts and ``ground_truth`` carries the true pose, one per odom.
 
 All pybullet work happens on the node's own loop thread: zenoh handlers only store the newest
 command or queue a reset request and wake the loop (pybullet clients are not thread-safe, and no
@@ -36,7 +37,15 @@ from common.keys import Keys
 from common.messages import LaserScan, OccupancyGrid, Odometry, Replan, ResetRequest, Twist
 from common.node import Node
 from common.transport import QoS, ZenohOptions
-from services.sim.core import ClockConfig, LidarConfig, OdomNoiseConfig, Outgoing, RobotConfig, SimCore, SimRunner
+from services.sim.core import (
+    ClockConfig,
+    LidarConfig,
+    OdomNoiseConfig,
+    Outgoing,
+    RobotConfig,
+    SimCore,
+    SimRunner,
+)
 from services.sim.world import World
 
 log = logging.getLogger("agv.sim")
