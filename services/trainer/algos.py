@@ -1,8 +1,15 @@
 """The local controller's training algorithms by name: each gives an update rule and a policy.
 
-``LOCAL_ALGOS[name](obs_dim, act_low, act_high, seed, total_steps)`` -> :class:`AlgoParts`. The
-learner keeps the update rule, the actor keeps the policy; in one process they are two objects that
+``LOCAL_ALGOS[name](obs_dim, act_low, act_high, seed, total_steps, **options)`` -> :class:`AlgoParts`.
+The learner keeps the update rule, the actor keeps the policy; in one process they are two objects that
 only exchange ``PolicyWeights``, exactly as over zenoh.
+
+``options`` name fields of the algorithm's config dataclasses (``DDPGConfig``; for oddpg also
+``ODDPGConfig``'s own; ``DQNConfig``) plus ``start_steps`` (ddpg's uniform-random start). The configs are
+built from exactly what is given: an option left out is the config's own default (Table 1's values
+among them), so no default is written here. An unknown option is a TypeError (a typo never falls back
+silently). `agv train local` passes the recipe (``services.trainer.recipe``); the distributed trainer
+and actors pass what their commands say.
 """
 
 from __future__ import annotations
@@ -22,6 +29,10 @@ from services.local_controller.learned import DQN_GRID
 from services.local_controller.oddpg import ODDPG, ODDPGConfig, ODDPGController
 from services.trainer.policies import DDPGPolicy, DQNPolicy, ODDPGPolicy
 
+# a schedule not given (ODDPG's PID floor decay, DQN's epsilon decay) spans this fraction of the run's
+# total_steps: the distributed commands' --total-steps sizes them so (services/trainer/dist_cli.py)
+SCHEDULE_FRAC = 0.3
+
 
 @dataclass
 class AlgoParts:
@@ -30,37 +41,60 @@ class AlgoParts:
     act_dim: int              # width of the stored action
     save: Callable[[Path, dict[str, Any]], None]  # shipped-weights writer
     config: dict[str, Any]
+    n_step: int = 1           # the returns the rule bootstraps for: the actor must emit the same
+
+
+def _fields(cls: type, exclude: tuple[str, ...] = ()) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)} - set(exclude)
+
+
+def _build(cls: type, kw: dict[str, Any], names: set[str], **fixed: Any) -> Any:
+    """``cls`` from the options in ``kw`` that are its fields (lists -> tuples), over its defaults."""
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in kw.items() if k in names}
+    return cls(**{**given, **fixed})
+
+
+def _check(algo: str, kw: dict[str, Any], known: set[str]) -> None:
+    unknown = sorted(set(kw) - known)
+    if unknown:
+        raise TypeError(f"{algo}: unknown option(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})")
+
+
+_DDPG_OPTS = _fields(DDPGConfig, exclude=("seed",))
+_ODDPG_OPTS = _fields(ODDPGConfig, exclude=("ddpg", "pid"))
+_DQN_OPTS = _fields(DQNConfig, exclude=("seed",))
 
 
 def _oddpg(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> AlgoParts:
-    ddpg_cfg = DDPGConfig(bc_weight=kw.get("bc_weight", 0.0), seed=seed, batch_size=kw.get("batch_size", 256),
-                          hidden=tuple(kw.get("hidden", (256, 256))), twin_critic=kw.get("twin_critic", False),
-                          n_step=kw.get("n_step", 1), noise=kw.get("noise", "gaussian"),
-                          noise_std=kw.get("noise_std", 0.2))
-    decay = kw.get("floor_decay_steps") or max(1, int(total_steps * kw.get("floor_decay_frac", 0.3)))
-    cfg = ODDPGConfig(ddpg=ddpg_cfg, floor_start=kw.get("floor_start", 1.0), floor_decay_steps=decay,
-                      floor_end=kw.get("floor_end", 0.0), q_margin=kw.get("q_margin", 0.0))
+    _check("oddpg", kw, _DDPG_OPTS | _ODDPG_OPTS)
+    ddpg_cfg = _build(DDPGConfig, kw, _DDPG_OPTS, seed=seed)
+    if "floor_decay_steps" not in kw:
+        kw = {**kw, "floor_decay_steps": max(1, int(total_steps * SCHEDULE_FRAC))}
+    cfg = _build(ODDPGConfig, kw, _ODDPG_OPTS, ddpg=ddpg_cfg)
     rule = ODDPG(obs_dim, 2, low, high, cfg)
     actor_side = DDPG(obs_dim, 2, low, high, ddpg_cfg)
     actor_side.load_state_tensors(rule.ddpg.state_tensors())
     policy = ODDPGPolicy(ODDPGController(actor_side, cfg, seed=seed + 1))
-    return AlgoParts(rule, policy, 2, lambda p, extra: rule.save(p, extra), dataclasses.asdict(cfg))
+    return AlgoParts(rule, policy, 2, lambda p, extra: rule.save(p, extra), dataclasses.asdict(cfg),
+                     ddpg_cfg.n_step)
 
 
 def _ddpg(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> AlgoParts:
-    cfg = DDPGConfig(seed=seed, batch_size=kw.get("batch_size", 256), hidden=tuple(kw.get("hidden", (256, 256))),
-                     twin_critic=kw.get("twin_critic", False), n_step=kw.get("n_step", 1),
-                     noise=kw.get("noise", "gaussian"), noise_std=kw.get("noise_std", 0.2))
+    _check("ddpg", kw, _DDPG_OPTS | {"start_steps"})
+    cfg = _build(DDPGConfig, kw, _DDPG_OPTS, seed=seed)
     rule = DDPG(obs_dim, 2, low, high, cfg)
     actor_side = DDPG(obs_dim, 2, low, high, cfg)
     actor_side.load_state_tensors(rule.state_tensors())
-    policy = DDPGPolicy(actor_side, start_steps=kw.get("start_steps", 1000))
-    return AlgoParts(rule, policy, 2, lambda p, extra: rule.save(p, extra=extra), dataclasses.asdict(cfg))
+    policy = DDPGPolicy(actor_side, **{k: kw[k] for k in ("start_steps",) if k in kw})
+    return AlgoParts(rule, policy, 2, lambda p, extra: rule.save(p, extra=extra), dataclasses.asdict(cfg),
+                     cfg.n_step)
 
 
 def _dqn(obs_dim: int, low, high, seed: int, total_steps: int, **kw: Any) -> AlgoParts:
-    cfg = DQNConfig(seed=seed, batch_size=kw.get("batch_size", 256), hidden=tuple(kw.get("hidden", (256, 256))),
-                    eps_decay_steps=max(1, int(total_steps * kw.get("eps_decay_frac", 0.3))))
+    _check("dqn", kw, _DQN_OPTS)
+    if "eps_decay_steps" not in kw:
+        kw = {**kw, "eps_decay_steps": max(1, int(total_steps * SCHEDULE_FRAC))}
+    cfg = _build(DQNConfig, kw, _DQN_OPTS, seed=seed)
     grid = DQN_GRID
     rule = DQN(obs_dim, len(grid), cfg)
     actor_side = DQN(obs_dim, len(grid), cfg)

@@ -11,16 +11,12 @@ import typer
 
 from services.cliutil import fail
 from services.local_controller.core import CONTROLLERS
+from services.trainer.recipe import LOCAL_ALGOS, RECIPE, UTD_BY_ALGO, LocalTrainConfig
 
-LOCAL_ALGOS = ("oddpg", "ddpg", "dqn")
-
-# `agv train local`'s defaults: the recipe of the paper's ablation (README, MODEL_CARD_oddpg_nobc.md), so
-# `agv train local --algo oddpg|ddpg --seed S` is that run. Table 1's values (discount, learning rates, soft
-# update, buffer) stay in the algorithms' configs; these are the choices the paper leaves open.
-RECIPE: dict[str, Any] = {"steps": 1_000_000, "max_minutes": 35.0, "hidden": "128,128", "batch_size": 128,
-                          "n_step": 5, "noise": "ou", "noise_std": 0.25,
-                          "floor_decay_steps": 60_000, "q_margin": -3.0}
-RECIPE_UTD = {"oddpg": 1.0, "ddpg": 1.0, "dqn": 0.5}  # DQN's shipped run (MODEL_CARD_dqn.md) used 0.5
+# `agv train local`'s defaults come from services/trainer/recipe.py (the ablation's recipe: README,
+# MODEL_CARD_oddpg_nobc.md), so `agv train local --algo oddpg|ddpg --seed S` is that run; an option
+# without a default here (None) is left to the algorithm's config (Table 1's values stay there)
+_LOOP = LocalTrainConfig()
 
 
 def register(app: typer.Typer) -> None:
@@ -28,35 +24,40 @@ def register(app: typer.Typer) -> None:
 
     @train.command("local")
     def local(
-        algo: Annotated[str, typer.Option(help="oddpg, ddpg or dqn")] = "oddpg",
-        steps: Annotated[int, typer.Option(help="environment steps")] = RECIPE["steps"],
-        seed: Annotated[int, typer.Option()] = 0,
+        algo: Annotated[str, typer.Option(help=", ".join(LOCAL_ALGOS))] = _LOOP.algo,
+        steps: Annotated[int, typer.Option(help="environment steps")] = _LOOP.steps,
+        seed: Annotated[int, typer.Option()] = _LOOP.seed,
         out: Annotated[Path, typer.Option(help="run folder (log.jsonl, weights, eval.json)")] = Path("runs/local"),
-        world: Annotated[str, typer.Option(help="world, or several separated by commas (one per episode)")] = "open8x8",
-        max_minutes: Annotated[float, typer.Option(help="wall-time budget")] = RECIPE["max_minutes"],
+        world: Annotated[str, typer.Option(help="world, or several separated by commas (one per episode)")] = _LOOP.world,
+        max_minutes: Annotated[float, typer.Option(help="wall-time budget")] = _LOOP.max_minutes,
         utd: Annotated[float | None, typer.Option(
-            help="updates per env step (default 1.0; dqn 0.5)", show_default=False)] = None,
-        batch_size: Annotated[int, typer.Option()] = RECIPE["batch_size"],
-        hidden: Annotated[str, typer.Option(help="hidden layer sizes, comma separated")] = RECIPE["hidden"],
-        eval_every: Annotated[int, typer.Option()] = 10_000,
-        eval_episodes: Annotated[int, typer.Option()] = 50,
-        final_eval: Annotated[int, typer.Option(help="targets in the final evaluation")] = 200,
-        goals: Annotated[str, typer.Option(help="random or line_of_sight")] = "random",
+            help=f"updates per env step (default {_LOOP.utd}; "
+                 + ", ".join(f"{a} {u}" for a, u in UTD_BY_ALGO.items()) + ")", show_default=False)] = None,
+        batch_size: Annotated[int, typer.Option()] = _LOOP.batch_size,
+        hidden: Annotated[str, typer.Option(help="hidden layer sizes, comma separated")] = ",".join(map(str, RECIPE.hidden)),
+        eval_every: Annotated[int, typer.Option()] = _LOOP.eval_every,
+        eval_episodes: Annotated[int, typer.Option()] = _LOOP.eval_episodes,
+        final_eval: Annotated[int, typer.Option(help="targets in the final evaluation")] = _LOOP.final_eval,
+        goals: Annotated[str, typer.Option(help="random or line_of_sight")] = _LOOP.goals,
         starts: Annotated[str, typer.Option(
             help="training episodes start at the origin (the paper) or at a random reachable cell; "
-                 "evaluations always start at the origin")] = "origin",
-        floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays to 0")] = RECIPE["floor_decay_steps"],
-        floor_start: Annotated[float, typer.Option(help="oddpg: PID floor at the first step")] = 1.0,
-        floor_end: Annotated[float, typer.Option(help="oddpg: PID floor after the decay")] = 0.0,
-        bc_weight: Annotated[float, typer.Option(help="oddpg: weight of the Q-filtered BC term toward the PID (0 = none)")] = 0.0,
-        q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = RECIPE["q_margin"],
+                 "evaluations always start at the origin")] = _LOOP.starts,
+        floor_decay_steps: Annotated[int, typer.Option(help="oddpg: steps over which the PID floor decays")] = RECIPE.floor_decay_steps,
+        floor_start: Annotated[float | None, typer.Option(
+            help="oddpg: PID floor at the first step (default: ODDPGConfig.floor_start)", show_default=False)] = None,
+        floor_end: Annotated[float | None, typer.Option(
+            help="oddpg: PID floor after the decay (default: ODDPGConfig.floor_end)", show_default=False)] = None,
+        bc_weight: Annotated[float | None, typer.Option(
+            help="oddpg: weight of the Q-filtered BC term toward the PID, 0 = none (default: DDPGConfig.bc_weight)",
+            show_default=False)] = None,
+        q_margin: Annotated[float, typer.Option(help="oddpg: Q advantage the actor needs over the PID to act")] = RECIPE.q_margin,
         twin_critic: Annotated[bool, typer.Option("--twin-critic", help="oddpg/ddpg: clipped double Q (TD3)")] = False,
-        time_penalty: Annotated[float, typer.Option(help="per-step penalty added to eq. (3)")] = 0.0,
+        time_penalty: Annotated[float, typer.Option(help="per-step penalty added to eq. (3)")] = _LOOP.time_penalty,
         proximity_penalty: Annotated[float, typer.Option(
-            help="training shaping: up to this much per step within 0.5 m of an obstacle (0 = eq. (3))")] = 0.0,
-        n_step: Annotated[int, typer.Option(help="oddpg/ddpg: n-step returns (1 = plain TD)")] = RECIPE["n_step"],
-        noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = RECIPE["noise"],
-        noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = RECIPE["noise_std"],
+            help="training shaping: up to this much per step within 0.5 m of an obstacle (0 = eq. (3))")] = _LOOP.proximity_penalty,
+        n_step: Annotated[int, typer.Option(help="oddpg/ddpg: n-step returns (1 = plain TD)")] = RECIPE.n_step,
+        noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = RECIPE.noise,
+        noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = RECIPE.noise_std,
         init: Annotated[Path | None, typer.Option(help="start from these weights (fine-tuning; --hidden must match)")] = None,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
@@ -66,12 +67,12 @@ def register(app: typer.Typer) -> None:
         """
         if algo not in LOCAL_ALGOS:
             fail(f"--algo must be one of {', '.join(LOCAL_ALGOS)}, got {algo!r}")
-        utd = RECIPE_UTD[algo] if utd is None else utd
-        if steps <= 0 or max_minutes <= 0 or utd <= 0 or batch_size <= 0:
+        loop = {"utd": utd} if utd is not None else {}
+        if steps <= 0 or max_minutes <= 0 or (utd is not None and utd <= 0) or batch_size <= 0:
             fail("--steps, --max-minutes, --utd and --batch-size must be positive")
         if time_penalty < 0 or proximity_penalty < 0:
             fail("--time-penalty and --proximity-penalty must be >= 0")
-        if not 0.0 <= floor_start <= 1.0 or not 0.0 <= floor_end <= 1.0:
+        if any(f is not None and not 0.0 <= f <= 1.0 for f in (floor_start, floor_end)):
             fail("--floor-start and --floor-end must be within [0, 1]")
         if starts not in ("origin", "random"):
             fail(f"--starts must be origin or random, got {starts!r}")
@@ -81,20 +82,22 @@ def register(app: typer.Typer) -> None:
             assert layers and min(layers) > 0
         except (ValueError, AssertionError):
             fail(f"--hidden must be positive integers separated by commas, got {hidden!r}")
-        from services.trainer.local_train import LocalTrainConfig
         from services.trainer.local_train import train as run
 
-        cfg = LocalTrainConfig(algo=algo, steps=steps, seed=seed, world=world, max_minutes=max_minutes, utd=utd,
-                               batch_size=batch_size, eval_every=eval_every, eval_episodes=eval_episodes,
-                               final_eval=final_eval, goals=goals, time_penalty=time_penalty,
-                               proximity_penalty=proximity_penalty, init=str(init or ""),
-                               starts=starts)
-        kw = ({"floor_decay_steps": floor_decay_steps, "bc_weight": bc_weight, "q_margin": q_margin,
-               "floor_start": floor_start, "floor_end": floor_end}
-              if algo == "oddpg" else {})
-        kw["hidden"] = layers
+        cfg = LocalTrainConfig.for_algo(algo, steps=steps, seed=seed, world=world, max_minutes=max_minutes,
+                                        batch_size=batch_size, eval_every=eval_every, eval_episodes=eval_episodes,
+                                        final_eval=final_eval, goals=goals, time_penalty=time_penalty,
+                                        proximity_penalty=proximity_penalty, init=str(init or ""), starts=starts,
+                                        **loop)
+        # the algorithm options: what was set, or the recipe's; None = the algorithm config's own default
+        kw: dict[str, Any] = {"hidden": layers}
+        if algo == "oddpg":
+            given = {"floor_decay_steps": floor_decay_steps, "q_margin": q_margin, "bc_weight": bc_weight,
+                     "floor_start": floor_start, "floor_end": floor_end}
+            kw.update({k: v for k, v in given.items() if v is not None})
         if algo != "dqn":
-            kw["twin_critic"] = twin_critic
+            if twin_critic:
+                kw["twin_critic"] = True
             if n_step < 1:
                 fail(f"--n-step must be >= 1, got {n_step}")
             kw["n_step"] = n_step
@@ -105,7 +108,12 @@ def register(app: typer.Typer) -> None:
             final = run(cfg, out, progress=not quiet, **kw)
         except ValueError as e:  # --init: a missing file, another algorithm's, or networks unlike --hidden
             fail(str(e))
-        _table([final], title=f"{algo}: final evaluation ({world})")
+        from services.trainer.local_train import final_rows
+
+        rows, legend = final_rows(final)
+        _table(rows, title=f"{algo}: final evaluation of the best weights (step {final['best_step']}), "
+                           f"{final['episodes']} targets, no exploration ({world})")
+        print(legend, file=sys.stderr)
         print(json.dumps(final))
 
     @train.command("global")
@@ -261,8 +269,6 @@ def _register_plan_figures(app: typer.Typer) -> None:
             fail(f"cannot evaluate or plot {', '.join(map(str, runs))}: {e}")
         for p in paths:
             typer.echo(str(p))
-
-
 
 
 def _check_world(world: str, training: bool = True) -> None:

@@ -4,11 +4,22 @@ Loop: the actor steps the env ``chunk`` times (ExperienceBatch, EpisodeSummary),
 batches and does the updates the update-to-data ratio has earned, and every ``sync_every`` steps the
 actor takes the learner's PolicyWeights. Every ``eval_every`` steps the current weights are saved and
 evaluated without exploration through the run-time controller (the best are kept). At the end the
-best weights get the full evaluation (``final_eval`` targets).
+best weights get the full evaluation (``final_eval`` targets): for oddpg both as run (actor + critic
+Q-filter + PID) and the actor alone (``oddpg-actor``), so the table says what the network does on its own.
 
-Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome; per interval:
-losses, PID share, steps/s; per evaluation: rates), ``weights.safetensors`` (best), ``last.safetensors``,
-``eval.json`` (final evaluation).
+Who acted: ODDPG's executed actions come from the actor or from the PID (the decaying floor and the
+Q-filter). Each training episode records ``pid_share`` (its executed actions the PID chose), and the
+progress display separates, over the last :data:`WINDOW` training episodes:
+
+- ``success``: the episodes that reached the target (with exploration noise and the PID floor);
+- ``actor-led success``: the episodes that reached it with the actor choosing more than half of the
+  executed actions (pid_share < 0.5), over the same episodes: the policy's own success;
+- ``PID share``: the executed actions the PID chose, over all steps of those episodes.
+
+Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome, pid_share; per
+interval: losses, PID share, steps/s, the window's rates; per evaluation: rates), ``weights.safetensors``
+(best), ``last.safetensors``, ``eval.json`` (final evaluation). The weights' metadata carries the loop's
+config and the algorithm options, so a file says how it was trained.
 """
 
 from __future__ import annotations
@@ -17,43 +28,21 @@ import json
 import logging
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import torch
+import numpy as np
 
-from services.trainer.actor import Actor
-from services.trainer.algos import LOCAL_ALGOS, load_init, read_init
-from services.trainer.envs import make_env, reset_options
-from services.trainer.evaluate import evaluate_named
-from services.trainer.learner import Learner, LearnerConfig
+from services.trainer.recipe import RECIPE, LocalTrainConfig
+
+__all__ = ["LocalTrainConfig", "JsonlLog", "algo_options", "final_evaluation", "train", "window_stats", "WINDOW"]
 
 log = logging.getLogger("agv.trainer")
 
-
-@dataclass(frozen=True)
-class LocalTrainConfig:
-    algo: str = "oddpg"
-    steps: int = 200_000
-    seed: int = 0
-    world: str = "open8x8"
-    max_minutes: float = 60.0
-    chunk: int = 50               # env steps between learner turns
-    sync_every: int = 50          # env steps between weight hand-overs
-    utd: float = 0.5              # updates per env step
-    batch_size: int = 256
-    warmup: int = 1000
-    log_every: int = 2000         # steps between interval records
-    eval_every: int = 10_000
-    eval_episodes: int = 50
-    final_eval: int = 200
-    eval_seed: int = 10_000
-    goals: str = "random"
-    time_penalty: float = 0.0     # per-step penalty added to eq. (3) (0 = the paper's reward)
-    proximity_penalty: float = 0.0  # shaping: up to this much per step near obstacles (0 = eq. (3))
-    init: str = ""                # weights file to start from (fine-tuning); "" = fresh networks
-    starts: str = "origin"        # training episodes start at the origin (the paper) or "random"
+WINDOW = 100           # training episodes the progress display's rates are over
+ACTOR_LED = 0.5        # an episode is the actor's when the PID chose less than this share of its actions
 
 
 class JsonlLog:
@@ -69,47 +58,116 @@ class JsonlLog:
         self.f.close()
 
 
-def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: Any) -> dict[str, Any]:
+class _WhoActed:
+    """The actor's policy, recording for each executed action whether its guide (ODDPG's PID) chose it.
+
+    It uses only the Policy protocol: after every ``act`` the inner policy's ``pop_stats()`` says
+    whether that one action was the guide's; the counts are kept here, per step (so each finished
+    episode takes its own steps, in order) and per interval (``pop_stats``, as before).
+    """
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.algo = policy.algo
+        self._steps: deque[bool] = deque()
+        self._n = self._guide = 0
+
+    @property
+    def version(self) -> int:
+        return self.policy.version
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, obs: np.ndarray, explore: bool, step: int) -> tuple[np.ndarray, np.ndarray]:
+        out = self.policy.act(obs, explore, step)
+        guided = self.policy.pop_stats().get("guide_share", 0.0) > 0.5
+        self._steps.append(guided)
+        self._n += 1
+        self._guide += guided
+        return out
+
+    def load(self, weights: Any) -> None:
+        self.policy.load(weights)
+
+    def pop_stats(self) -> dict[str, float]:
+        share = self._guide / self._n if self._n else 0.0
+        self._n = self._guide = 0
+        return {"guide_share": share}
+
+    def episode_guided(self, length: int) -> int:
+        """The guide's actions among the oldest ``length`` recorded steps (one finished episode)."""
+        return sum(self._steps.popleft() for _ in range(min(length, len(self._steps))))
+
+
+def window_stats(episodes: list[tuple[str, int, int]]) -> dict[str, float]:
+    """Rates over training episodes given as (outcome, steps, PID-chosen steps): ``success`` (reached),
+    ``actor_led_success`` (reached with the PID choosing less than half the steps), ``pid_share``
+    (PID-chosen steps over all steps). Empty: zeros."""
+    n = len(episodes)
+    steps = sum(s for _, s, _ in episodes)
+    return {"episodes": n,
+            "success": sum(o == "reached" for o, _, _ in episodes) / n if n else 0.0,
+            "actor_led_success": sum(o == "reached" and g < ACTOR_LED * s for o, s, g in episodes) / n if n else 0.0,
+            "pid_share": sum(g for _, _, g in episodes) / steps if steps else 0.0}
+
+
+def algo_options(cfg: LocalTrainConfig, **options: Any) -> dict[str, Any]:
+    """The LOCAL_ALGOS keywords a run of ``cfg`` gets: the recipe's for ``cfg.algo`` with ``options`` over them
+    (an option in neither is the algorithm config's own default)."""
+    return {**RECIPE.kwargs(cfg.algo), **options}
+
+
+def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: Any) -> dict[str, Any]:
+    """Train ``cfg.algo``; ``options`` are LOCAL_ALGOS keywords over the recipe's (``recipe.RECIPE``)."""
+    import torch
+
+    from services.sim.env import RewardConfig
+    from services.trainer.actor import Actor
+    from services.trainer.algos import LOCAL_ALGOS, load_init, read_init
+    from services.trainer.envs import make_env, reset_options
+    from services.trainer.learner import Learner, LearnerConfig
+
     torch.set_num_threads(1)
     init = read_init(Path(cfg.init), cfg.algo) if cfg.init else None  # a bad file fails before anything starts
+    opts = algo_options(cfg, **options)
     out.mkdir(parents=True, exist_ok=True)
-    from services.sim.env import RewardConfig
-
     reward = RewardConfig(time_penalty=cfg.time_penalty, proximity_penalty=cfg.proximity_penalty)
     env = make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward)
     eval_env = make_env(cfg.world, cfg.goals, reward=reward)
     obs_dim = int(env.observation_space.shape[0])
     low, high = env.action_space.low, env.action_space.high
-    parts = LOCAL_ALGOS[cfg.algo](obs_dim, low, high, cfg.seed, cfg.steps,
-                                  batch_size=cfg.batch_size, **algo_kw)
+    parts = LOCAL_ALGOS[cfg.algo](obs_dim, low, high, cfg.seed, cfg.steps, batch_size=cfg.batch_size, **opts)
     learner = Learner(parts.rule, obs_dim, parts.act_dim,
                       LearnerConfig(batch_size=cfg.batch_size, warmup=cfg.warmup, utd=cfg.utd), cfg.seed)
     if init is not None:
         load_init(parts, init, Path(cfg.init))
         parts.policy.load(learner.weights())
-    actor = Actor(env, parts.policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
-                  reset_options=lambda rng: reset_options(cfg.starts), n_step=algo_kw.get("n_step", 1))
+    policy = _WhoActed(parts.policy)
+    actor = Actor(env, policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
+                  reset_options=lambda rng: reset_options(cfg.starts), n_step=parts.n_step)
     jl = JsonlLog(out / "log.jsonl")
-    jl.write("config", algo=cfg.algo, train=asdict(cfg), algo_config=parts.config, extra=algo_kw)
+    jl.write("config", algo=cfg.algo, train=asdict(cfg), algo_config=parts.config, extra=opts)
+    meta = {"seed": cfg.seed, "train": asdict(cfg), "options": opts}
     t0 = time.monotonic()
     best = (-1.0, 0)
-    recent: deque[str] = deque(maxlen=100)
+    recent: deque[tuple[str, int, int]] = deque(maxlen=WINDOW)
     loss_sums: dict[str, float] = {}
     n_loss = 0
     next_log, next_eval = cfg.log_every, cfg.eval_every
-    bar = _Bar(cfg.steps, cfg.algo, progress)
+    screen = _Screen(cfg.steps, cfg.algo, progress)
 
-    def evaluate(step: int) -> float:
+    def evaluate(step: int) -> None:
         nonlocal best
         ck = out / "last.safetensors"
-        parts.save(ck, {"step": step, "seed": cfg.seed})
-        res = evaluate_named(eval_env, cfg.algo, str(ck), cfg.eval_episodes, cfg.eval_seed + 50_000)
-        s = res.summary()
+        parts.save(ck, {"step": step, **meta})
+        s = _evaluate(eval_env, cfg.algo, ck, cfg.eval_episodes, cfg.eval_seed + 50_000,
+                      screen.task(f"evaluating step {step}", cfg.eval_episodes, transient=True))
         jl.write("eval", step=step, wall=time.monotonic() - t0, **s)
+        screen.evaluated(step, s)
         if s["success_rate"] > best[0]:
             best = (s["success_rate"], step)
             (out / "weights.safetensors").write_bytes(ck.read_bytes())
-        return s["success_rate"]
 
     try:
         while actor.steps < cfg.steps and time.monotonic() - t0 < cfg.max_minutes * 60:
@@ -122,69 +180,155 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **algo_kw: An
                 for k, v in losses.items():
                     loss_sums[k] = loss_sums.get(k, 0.0) + v
             if actor.steps % cfg.sync_every < cfg.chunk and learner.ready:
-                parts.policy.load(learner.weights())
+                policy.load(learner.weights())
             for ep in o.episodes:
-                recent.append(ep.outcome)
+                guided = policy.episode_guided(ep.length)
+                recent.append((ep.outcome, ep.length, guided))
                 jl.write("episode", episode=ep.episode, step=actor.steps, ret=ep.ret, steps=ep.length,
-                         outcome=ep.outcome, version=ep.policy_version, wall=time.monotonic() - t0)
+                         outcome=ep.outcome, pid_share=guided / ep.length, version=ep.policy_version,
+                         wall=time.monotonic() - t0)
             if actor.steps >= next_log:
                 next_log += cfg.log_every
                 wall = time.monotonic() - t0
+                w = window_stats(list(recent))
                 jl.write("interval", step=actor.steps, wall=wall, sps=actor.steps / wall,
                          losses={k: v / max(1, n_loss) for k, v in loss_sums.items()},
-                         **parts.policy.pop_stats(), **learner.stats(),
-                         success_recent=_rate(recent))
+                         **policy.pop_stats(), **learner.stats(), success_recent=w["success"],
+                         actor_led_success_recent=w["actor_led_success"], pid_share_recent=w["pid_share"])
                 loss_sums, n_loss = {}, 0
             if actor.steps >= next_eval:
                 next_eval += cfg.eval_every
-                bar.note(f"eval {evaluate(actor.steps):.0%}")
-            bar.update(actor.steps, actor.episode, _rate(recent))
+                evaluate(actor.steps)
+            screen.training(actor.steps, actor.episode, window_stats(list(recent)))
         wall = time.monotonic() - t0
-        if next_eval - cfg.eval_every != actor.steps:  # the last steps were not evaluated yet
+        if best[1] == 0:  # no periodic evaluation yet: the last weights are the only candidate
+            parts.save(out / "last.safetensors", {"step": actor.steps, **meta})
+            (out / "weights.safetensors").write_bytes((out / "last.safetensors").read_bytes())
+            best = (best[0], actor.steps)
+        elif next_eval - cfg.eval_every != actor.steps:  # the last steps were not evaluated yet
             evaluate(actor.steps)
-        final = evaluate_named(eval_env, cfg.algo, str(out / "weights.safetensors"), cfg.final_eval,
-                               cfg.eval_seed).summary()
+        final = final_evaluation(eval_env, cfg, out / "weights.safetensors", screen.task)
         final.update(train_steps=actor.steps, train_wall_s=wall, best_step=best[1], seed=cfg.seed,
                      world=cfg.world, goals=cfg.goals, algo=cfg.algo)
         jl.write("final", **final)
         (out / "eval.json").write_text(json.dumps(final, indent=2) + "\n")
         return final
     finally:
-        bar.close()
+        screen.close()
         jl.close()
         env.close()
         eval_env.close()
 
 
-def _rate(outcomes) -> float:
-    return sum(o == "reached" for o in outcomes) / len(outcomes) if outcomes else 0.0
+def final_evaluation(env: Any, cfg: LocalTrainConfig, weights: Path,
+                     task: Callable[..., Callable[[dict[str, Any]], None] | None] | None = None) -> dict[str, Any]:
+    """The best weights over ``cfg.final_eval`` targets (seeds ``eval_seed`` on): the run-time controller's
+    summary, and for oddpg its actor alone under ``"actor_alone"`` (``oddpg-actor``)."""
+    names = [cfg.algo] + (["oddpg-actor"] if cfg.algo == "oddpg" else [])
+    rows = [_evaluate(env, n, weights, cfg.final_eval, cfg.eval_seed,
+                      task(f"final evaluation: {n}", cfg.final_eval) if task else None) for n in names]
+    final = {**rows[0], "eval_seed": cfg.eval_seed}
+    if len(rows) > 1:
+        final["actor_alone"] = rows[1]
+    return final
 
 
-class _Bar:
-    """A rich progress bar on stderr (silent when ``enabled`` is false)."""
+def _evaluate(env: Any, controller: str, weights: Path, episodes: int, seed: int,
+              on_episode: Callable[[dict[str, Any]], None] | None) -> dict[str, Any]:
+    from services.trainer.evaluate import evaluate_named
+
+    return evaluate_named(env, controller, str(weights), episodes, seed, on_episode=on_episode).summary()
+
+
+def final_rows(final: dict[str, Any]) -> tuple[list[dict[str, Any]], str]:
+    """The final evaluation as table rows (the run-time controller, then for oddpg its actor alone) and
+    a legend that says what each row ran and how it differs from the progress display's numbers."""
+    from services.trainer.ship import RUNS_SHORT
+
+    rows = [final] + ([final["actor_alone"]] if final.get("actor_alone") else [])
+    first = final.get("eval_seed")
+    seeds = f"env seeds {first}-{first + final['episodes'] - 1}" if first is not None else "fixed env seeds"
+    legend = "\n".join([f"  {r['controller']}: {RUNS_SHORT.get(r['controller'], r['controller'])}" for r in rows]
+                       + [f"  targets: {seeds}, the same for every row; the progress display's 'training "
+                          f"episodes' explore (noise, PID floor) and its periodic evaluations use other targets"])
+    return rows, legend
+
+
+def describe_eval(s: dict[str, Any]) -> str:
+    share = s.get("pid_share")
+    return f"{s['success_rate']:.0%}" + ("" if share is None else f" (PID chose {share:.0%} of its commands)")
+
+
+class _Screen:
+    """The progress display on stderr (nothing when ``enabled`` is false): the training bar, a line of
+    training rates over the last WINDOW episodes, a line for the latest periodic evaluation, and a bar per
+    evaluation while it runs (the final ones stay on screen)."""
 
     def __init__(self, total: int, algo: str, enabled: bool) -> None:
-        self.p = None
+        self.live = None
+        self.algo = algo
         if not enabled:
             return
-        from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.console import Console, Group
+        from rich.live import Live
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        self.p = Progress(TextColumn(f"[bold]{algo}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                          TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                          console=Console(stderr=True), refresh_per_second=2)
-        self.task = self.p.add_task(algo, total=total, info="")
-        self.extra = ""
-        self.p.start()
+        self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(bar_width=30),
+                                 MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+        self.train_task = self.progress.add_task(f"train {algo}", total=total, info="")
+        self.lines = _Lines()
+        self.lines.set("train", "training episodes: none finished yet")
+        self.lines.set("eval", "periodic evaluation: none yet")
+        self.live = Live(Group(self.progress, self.lines), console=Console(stderr=True), refresh_per_second=2)
+        self.live.start()
 
-    def update(self, steps: int, episodes: int, success: float) -> None:
-        if self.p:
-            self.p.update(self.task, completed=steps,
-                          info=f"ep {episodes} success(100) {success:.0%} {self.extra}")
+    def training(self, steps: int, episodes: int, w: dict[str, float]) -> None:
+        if not self.live:
+            return
+        self.progress.update(self.train_task, completed=steps, info=f"ep {episodes}")
+        if w["episodes"]:
+            text = f"training episodes (exploring; last {w['episodes']}): reached {w['success']:.0%}"
+            if self.algo == "oddpg":
+                text += (f" | actor-led (PID < half the steps) and reached {w['actor_led_success']:.0%}"
+                         f" | PID chose {w['pid_share']:.0%} of the actions")
+            self.lines.set("train", text)
 
-    def note(self, s: str) -> None:
-        self.extra = s
+    def evaluated(self, step: int, s: dict[str, Any]) -> None:
+        if self.live:
+            self.lines.set("eval", f"periodic evaluation (no exploration, {s['controller']} as run, "
+                                   f"{s['episodes']} targets) at step {step}: reached {describe_eval(s)}")
+
+    def task(self, label: str, total: int, transient: bool = False) -> Callable[[dict[str, Any]], None] | None:
+        """A bar for an evaluation of ``total`` episodes; returns its per-episode callback (None: no display)."""
+        if not self.live:
+            return None
+        t = self.progress.add_task(label, total=total, info="")
+        done = {"n": 0, "reached": 0}
+
+        def advance(ep: dict[str, Any]) -> None:
+            done["n"] += 1
+            done["reached"] += ep["outcome"] == "reached"
+            self.progress.update(t, advance=1, info=f"reached {done['reached'] / done['n']:.0%}")
+            if transient and done["n"] >= total:
+                self.progress.remove_task(t)
+
+        return advance
 
     def close(self) -> None:
-        if self.p:
-            self.p.stop()
+        if self.live:
+            self.live.stop()
+
+
+class _Lines:
+    """Named text lines, rendered in the order first set (a rich renderable)."""
+
+    def __init__(self) -> None:
+        self.text: dict[str, str] = {}
+
+    def set(self, key: str, text: str) -> None:
+        self.text[key] = text
+
+    def __rich__(self) -> Any:
+        from rich.text import Text
+
+        return Text("\n".join(self.text.values()))

@@ -43,11 +43,23 @@ def group_by_algo(data: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]
     return groups
 
 
-def smooth(x: np.ndarray, k: int) -> np.ndarray:
-    if len(x) < k or k <= 1:
-        return x
+def moving_mean(x: np.ndarray, k: int) -> np.ndarray:
+    """The trailing mean over ``k`` values: entry i is the mean of x[i-k+1 .. i], NaN for the first k-1
+    (no partial or cumulative windows at the start, so every plotted point averages ``k`` episodes)."""
+    x = np.asarray(x, float)
+    out = np.full(len(x), np.nan)
+    if k < 1 or len(x) < k:
+        return out
     c = np.cumsum(np.insert(x, 0, 0.0))
-    return np.concatenate([np.cumsum(x[:k - 1]) / np.arange(1, k), (c[k:] - c[:-k]) / k])
+    out[k - 1:] = (c[k:] - c[:-k]) / k
+    return out
+
+
+def window_for(n: int, window: int) -> int:
+    """The moving mean's window for a run of ``n`` episodes: ``window``, shrunk to a quarter of the
+    episodes when the run has fewer than four windows' worth (a short run still shows a mean; the plot
+    says which window it used)."""
+    return max(1, min(window, n // 4))
 
 
 def mean_band(ax, xs: np.ndarray, series: list[np.ndarray], label: str, **kw: Any):
@@ -125,31 +137,59 @@ def _episode_steps(d: dict[str, Any]) -> np.ndarray:
     return np.cumsum([e["steps"] for e in eps]).astype(float)
 
 
-def _curves(ax_ret, ax_steps, runs: list[dict[str, Any]], window: int) -> str:
-    """Rows 1 and 2; returns the x label. One run: every episode in grey and the moving mean on top (the
-    paper's plot). Seeds: each seed's moving mean read at common environment steps (seeds that stand
-    still run fewer, longer episodes, so episode numbers would not line up), then mean and band."""
+def _curves(ax_ret, ax_steps, runs: list[dict[str, Any]], window: int) -> tuple[str, int]:
+    """Rows 1 and 2; returns the x label and the moving mean's window. One run: every episode in grey
+    and the moving mean on top (the paper's plot). Seeds: each seed's moving mean read at common
+    environment steps (seeds that stand still run fewer, longer episodes, so episode numbers would not
+    line up), then mean and band."""
+    k = window_for(min(len(d["episodes"]) for d in runs), window)
     if len(runs) == 1:
         for ax, key in ((ax_ret, "ret"), (ax_steps, "steps")):
             y = np.array([e[key] for e in runs[0]["episodes"]], float)
-            ax.plot(np.arange(len(y)), y, color="0.8", lw=0.5)
-            ax.plot(np.arange(len(y)), smooth(y, window), lw=1.5)
-        return "episode"
+            ax.plot(np.arange(len(y)), y, color="0.75", lw=0.6, label="each episode")
+            ax.plot(np.arange(len(y)), moving_mean(y, k), lw=1.6, color="tab:blue", label=f"mean of the last {k}")
+            ax.legend(loc="best", fontsize="small")
+        return "episode", k
     ends = [_episode_steps(d) for d in runs]
-    xs = np.linspace(max(e[0] for e in ends), min(e[-1] for e in ends), 400)
+    # from where every seed has a full window to where the shortest seed ends
+    xs = np.linspace(max(e[k - 1] for e in ends), min(e[-1] for e in ends), 400)
     for ax, key in ((ax_ret, "ret"), (ax_steps, "steps")):
-        series = [np.interp(xs, e, smooth(np.array([x[key] for x in d["episodes"]], float), window))
+        series = [np.interp(xs, e[k - 1:], moving_mean(np.array([x[key] for x in d["episodes"]], float), k)[k - 1:])
                   for d, e in zip(runs, ends, strict=True)]
-        mean_band(ax, xs, series, "mean")
-    return "environment steps"
+        mean_band(ax, xs, series, f"mean of the last {k} episodes")
+        ax.legend(loc="best", fontsize="small")
+    return "environment steps", k
 
 
 def _evals(ax, runs: list[dict[str, Any]]) -> None:
-    """Periodic evaluation (no exploration) over environment steps: each seed thin, their mean thick."""
+    """Periodic evaluations (no exploration) over environment steps: each seed thin, their mean thick,
+    each point marked (one evaluation is a point, not an invisible line); each finished seed's final
+    evaluation (more targets, best weights) as a star at its last step. Nothing to show: said so."""
     series = [[(e["step"], e["success_rate"]) for e in d["evals"]] for d in runs]
     for s in series:
-        ax.plot([x for x, _ in s], [y for _, y in s], lw=0.6, alpha=0.5, color="0.4")
-    pooled(ax, series, "mean", color="tab:blue")
+        if len(runs) > 1:
+            ax.plot([x for x, _ in s], [y for _, y in s], lw=0.6, alpha=0.5, color="0.4", marker=".")
+    if any(series):
+        # open circles, larger than the final star, so a periodic point under the star still shows
+        pooled(ax, series, "periodic (mean)" if len(runs) > 1 else "periodic", color="tab:blue", marker="o", ms=9,
+               mfc="none")
+    finals = [(d["final"].get("train_steps"), d["final"]["success_rate"]) for d in runs
+              if d["final"] and d["final"].get("train_steps") is not None]
+    if finals:
+        n = runs[0]["final"].get("episodes", "")
+        ax.plot([x for x, _ in finals], [y for _, y in finals], "*", color="tab:red", ms=10, ls="none",
+                label=f"final ({n} targets, best weights)", zorder=3)
+    if any(series) or finals:
+        ax.legend(loc="best", fontsize="small")
+        ax.set_xlim(left=0)  # from the start of training: one evaluation is not the whole axis
+    else:
+        ax.text(0.5, 0.5, "no evaluation in this log", ha="center", va="center", transform=ax.transAxes,
+                color="0.4")
+
+
+def _steps_formatter(x: float, _: Any) -> str:
+    """Environment steps on an axis: 1500 -> 1.5k, 2950 -> 2.95k, 20000 -> 20k (close ticks stay distinct)."""
+    return f"{x:.0f}" if abs(x) < 1000 else f"{x / 1000:g}k"
 
 
 def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
@@ -160,20 +200,39 @@ def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import FuncFormatter
 
     logs = [read_log(r) for r in runs]
-    groups = group_by_algo(logs)
     summary = seed_summary(logs)
+    fig = figure6_figure(logs, window, summary)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    out.with_suffix(".json").write_text(json.dumps({"algorithms": summary, "improvement": improvements(summary)},
+                                                   indent=1))
+    return out
+
+
+def figure6_figure(logs: list[dict[str, Any]], window: int = 50, summary: dict[str, Any] | None = None):
+    """The matplotlib figure of :func:`figure6` from :func:`read_log` results (not saved)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    groups = group_by_algo(logs)
+    summary = seed_summary(logs) if summary is None else summary
+    # constrained layout makes room for the two-line title (tight_layout cut it at the figure's edges)
     fig, axes = plt.subplots(3, len(groups), figsize=(max(6.4, 4.2 * len(groups)), 8.6), squeeze=False,
-                             sharey="row", sharex="row" if all(len(g) > 1 for g in groups.values()) else False)
+                             sharey="row", sharex="row" if all(len(g) > 1 for g in groups.values()) else False,
+                             layout="constrained")
+    windows = []
     for j, (algo, g) in enumerate(groups.items()):
-        xlabel = _curves(axes[0][j], axes[1][j], g, window)
+        xlabel, k = _curves(axes[0][j], axes[1][j], g, window)
+        windows.append(k)
         _evals(axes[2][j], g)
         s = summary.get(algo)
         title = algo if len(g) == 1 else f"{algo} ({len(g)} seeds)"
         if s:
-            title += f"\nfinal: mean {s['mean_success']:.1%}, worst {s['min_success']:.1%}"
+            title += (f"\nfinal: {s['mean_success']:.1%}" if len(g) == 1
+                      else f"\nfinal: mean {s['mean_success']:.1%}, worst {s['min_success']:.1%}")
         axes[0][j].set_title(title)
         for i, label in enumerate(("reward per episode", "steps per episode", "evaluation success")):
             ax = axes[i][j]
@@ -182,13 +241,10 @@ def figure6(runs: list[Path], out: Path, window: int = 50) -> Path:
                 ax.set_ylabel(label)
             ax.grid(alpha=0.3)
             if ax.get_xlabel() == "environment steps":
-                ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+                ax.xaxis.set_major_formatter(FuncFormatter(_steps_formatter))
         axes[2][j].set_ylim(-0.02, 1.02)
-    fig.suptitle(f"local controller training (moving mean over {window} episodes; seeds: mean and min-max)")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    out.with_suffix(".json").write_text(json.dumps({"algorithms": summary, "improvement": improvements(summary)},
-                                                   indent=1))
-    return out
+    seeds = "; seeds: mean and min-max band" if any(len(g) > 1 for g in groups.values()) else ""
+    ks = sorted(set(windows))
+    fig.suptitle(f"local controller training\nmoving mean over {'/'.join(map(str, ks))} episodes{seeds}",
+                 fontsize="medium")
+    return fig

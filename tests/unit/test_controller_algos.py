@@ -81,15 +81,21 @@ def test_pid_floor_decays():
 
 def test_oddpg_weights_round_trip_into_the_controller(tmp_path):
     rule = ODDPG(124, 2, [0.0, -1.0], [0.5, 1.0], ODDPGConfig(floor_decay_steps=123))
+    with torch.no_grad():  # a saturated actor: its tanh output sits at -1 or +1, the limits' ends
+        rule.ddpg.actor.net[-2].weight.mul_(1000.0)
     path = tmp_path / "oddpg.safetensors"
     rule.save(path, {"step": 5})
     ctrl = make_controller("oddpg", path)
     assert ctrl.cfg == rule.cfg
-    obs = np.random.default_rng(0).random(124).astype(np.float32)
+    obs = np.random.default_rng(0).random((64, 124)).astype(np.float32)
     np.testing.assert_array_equal(ctrl.agent.act(obs), rule.ddpg.act(obs))
-    ddpg_ctrl = make_controller("ddpg", path)  # the same file drives the actor alone
-    v, w = ddpg_ctrl.act(ControlInput.from_obs(obs))
-    assert 0.0 <= v <= 0.5 and -1.0 <= w <= 1.0
+    raw = rule.ddpg.act(obs)  # the actor's own output (tanh scaled to the limits), before clip_command
+    np.testing.assert_allclose(raw.min(0), [0.0, -1.0], atol=1e-5)  # it reaches the limits ...
+    np.testing.assert_allclose(raw.max(0), [0.5, 1.0], atol=1e-5)
+    assert np.all(raw >= [-1e-6, -1.0 - 1e-6]) and np.all(raw <= [0.5 + 1e-6, 1.0 + 1e-6])  # ... and no further
+    for name in ("ddpg", "oddpg-actor"):  # the same file drives the actor alone: its command is the raw output
+        c = make_controller(name, path)
+        assert c.act(ControlInput.from_obs(obs[0])) == (float(raw[0, 0]), float(raw[0, 1]))
 
 
 def test_registry_names_and_errors(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from common.rl.ddpg import DDPG, DDPGConfig
@@ -49,10 +50,23 @@ def test_ddpg_actions_within_limits_and_defaults_are_table1():
 
 
 def test_ddpg_bc_term_reports_filter_share():
-    agent = DDPG(6, 2, LOW, HIGH, DDPGConfig(hidden=(16,), bc_weight=1.0))
-    batch = _buffer().sample(64)
-    out = agent.update(batch, guide=batch.act)
-    assert 0.0 <= out["bc_share"] <= 1.0 and "bc_loss" in out
+    """By hand: a critic with Q(s, a) = 5 + a_w (normalised), an actor that says a = 0, five guides. The
+    Q-filter keeps the guides rated strictly above the actor (a_w > 0): 3 of 5, so bc_share = 0.6; the BC
+    loss is the mean squared distance to those 3 guides (normalised units): (0.5^2 + 1^2 + 0.25^2) / 3."""
+    agent = DDPG(6, 2, LOW, HIGH, DDPGConfig(hidden=(4,), bc_weight=1.0, critic_lr=0.0))  # the critic stays put
+    with torch.no_grad():
+        for p in [*agent.critic.parameters(), *agent.actor.parameters()]:
+            p.zero_()
+        first, last = agent.critic.net[0], agent.critic.net[-1]
+        first.weight[0, 6 + 1] = 1.0  # input obs_dim + 1: the action's w
+        first.bias[0] = 5.0           # keeps the ReLU unit on
+        last.weight[0, 0] = 1.0
+    # v = 0.25 is the middle of [0, 0.5]: normalised 0, as the actor's; w in [-1, 1] is already normalised
+    guide = torch.tensor([[0.25, 0.5], [0.25, -0.5], [0.25, 1.0], [0.25, 0.0], [0.25, 0.25]])
+    batch = _buffer().sample(5)
+    out = agent.update(batch, guide=guide)
+    assert out["bc_share"] == pytest.approx(0.6)  # ties (a_w = 0) do not pass: strictly better only
+    assert out["bc_loss"] == pytest.approx((0.25 + 1.0 + 0.0625) / 3)
 
 
 def test_ddpg_safetensors_round_trip(tmp_path):

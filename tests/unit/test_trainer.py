@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -65,31 +66,82 @@ def test_episode_summaries_and_lost_batch_count(env):
     assert learner.stats()["lost_batches"] == {"a1": 2}
 
 
-def test_short_training_run_beats_a_random_policy(tmp_path, env):
+def _random_policy(env, episodes: int, base_seed: int):
     from services.trainer.evaluate import EvalResult
-    from services.trainer.local_train import LocalTrainConfig, train
 
-    cfg = LocalTrainConfig(algo="oddpg", steps=800, warmup=300, batch_size=64, utd=0.25, eval_every=10**9,
-                           eval_episodes=4, final_eval=8, log_every=400, max_minutes=5.0)
-    # 800 steps: the optional BC term toward the PID is what learns something this fast (over
-    # long runs it holds the actor back, so it is off by default)
-    final = train(cfg, tmp_path, progress=False, floor_decay_steps=400, hidden=(64, 64), bc_weight=1.0)
     rng = np.random.default_rng(0)
-    rand = EvalResult("random")
-    for i in range(8):  # a uniformly random policy on the same 8 targets
-        obs, _ = env.reset(seed=cfg.eval_seed + i, options=reset_options())
-        ret, done = 0.0, False
+    res = EvalResult("random")
+    for i in range(episodes):  # a uniformly random policy on the same targets
+        obs, _ = env.reset(seed=base_seed + i, options=reset_options())
+        ret, steps, done = 0.0, 0, False
         while not done:
             obs, r, term, trunc, info = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-            ret += r
-            done = term or trunc
-        rand.episodes.append({"outcome": info["outcome"], "ret": ret, "steps": 0})
-    r = rand.summary()
-    assert final["success_rate"] >= r["success_rate"]
-    assert final["mean_return"] > r["mean_return"] + 20.0
-    kinds = {json.loads(line)["type"] for line in (tmp_path / "log.jsonl").read_text().splitlines()}
-    assert {"config", "episode", "interval", "eval", "final"} <= kinds
+            ret, steps, done = ret + r, steps + 1, term or trunc
+        res.episodes.append({"outcome": info["outcome"], "ret": ret, "steps": steps})
+    return res.summary()
+
+
+TARGETS = 12       # evaluation targets (env seeds eval_seed ...)
+BAR = 0.25         # success the actor alone must reach: a random policy reaches about 3% (1 of 30)
+
+
+def test_short_training_run_beats_a_random_policy(tmp_path, env):
+    """The actor's own driving after a short run beats a random policy on the same targets.
+
+    The PID floor and the Q-filter are off, so every executed action in training is the actor's (the log
+    says so, per episode), and the evaluation runs the actor alone (`oddpg-actor`): nothing the PID
+    would do is counted. In so few steps the actor learns mostly from ODDPG's Q-filtered BC term toward
+    the PID on its own replayed states (bc_weight), so this checks the loop itself: the actor's
+    experience -> replay -> updates -> weights -> a better actor."""
+    from services.trainer.evaluate import evaluate_named
+    from services.trainer.local_train import LocalTrainConfig, train
+
+    cfg = LocalTrainConfig(algo="oddpg", steps=1500, warmup=300, batch_size=64, utd=1.0, eval_every=10**9,
+                           eval_episodes=4, final_eval=1, log_every=500, max_minutes=5.0)
+    final = train(cfg, tmp_path, progress=False, floor_start=0.0, floor_end=0.0, q_filter=False, hidden=(64, 64),
+                  bc_weight=5.0)
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    episodes = [r for r in records if r["type"] == "episode"]
+    assert episodes and all(r["pid_share"] == 0.0 for r in episodes)  # the PID executed nothing in training
+    assert all(r["guide_share"] == 0.0 for r in records if r["type"] == "interval")
+    assert final.get("pid_share", 0.0) == 0.0 and final["actor_alone"]["controller"] == "oddpg-actor"
+
+    ours = evaluate_named(env, "oddpg-actor", str(tmp_path / "weights.safetensors"), TARGETS, cfg.eval_seed).summary()
+    rand = _random_policy(env, TARGETS, cfg.eval_seed)
+    assert rand["success_rate"] < BAR <= ours["success_rate"], (ours, rand)
+    assert ours["mean_return"] > rand["mean_return"] + 50.0, (ours, rand)
+    kinds = {r["type"] for r in records}
+    assert {"config", "episode", "interval", "final"} <= kinds
     assert (tmp_path / "weights.safetensors").is_file() and json.loads((tmp_path / "eval.json").read_text())
+
+
+def test_window_stats_by_hand():
+    from services.trainer.local_train import window_stats
+
+    eps = [("reached", 100, 90),   # reached, but the PID chose 90% of the steps: not the actor's
+           ("reached", 50, 10),    # reached with the actor choosing 80%: the actor's own success
+           ("collision", 40, 0),
+           ("reached", 10, 5)]     # exactly half the PID's: not "less than half", so not the actor's
+    w = window_stats(eps)
+    assert w["episodes"] == 4 and w["success"] == 0.75 and w["actor_led_success"] == 0.25
+    assert w["pid_share"] == pytest.approx(105 / 200)
+    assert window_stats([]) == {"episodes": 0, "success": 0.0, "actor_led_success": 0.0, "pid_share": 0.0}
+
+
+@pytest.mark.parametrize("floor,expect", [(1.0, 1.0), (0.0, 0.0)])
+def test_each_training_episode_records_who_acted(env, floor, expect):
+    # floor 1: the PID executes every action; floor 0 and no Q-filter: the actor executes every action
+    from services.trainer.local_train import _WhoActed
+
+    parts = LOCAL_ALGOS["oddpg"](124, env.action_space.low, env.action_space.high, 0, 10**6, floor_start=floor,
+                                 floor_end=floor, q_filter=False, hidden=(16,))
+    policy = _WhoActed(parts.policy)
+    actor = Actor(env, policy, "a", batch_size=1000, seed=2, reset_options=lambda rng: reset_options())
+    out = actor.run(520)  # at least one episode ends (500-step limit)
+    assert out.episodes
+    for ep in out.episodes:
+        assert policy.episode_guided(ep.length) == expect * ep.length
+    assert policy.pop_stats()["guide_share"] == expect
 
 
 def test_figure6_png_from_logs(tmp_path):
@@ -103,6 +155,53 @@ def test_figure6_png_from_logs(tmp_path):
         (d / "log.jsonl").write_text("\n".join(lines) + "\n")
     out = figure6([tmp_path / "oddpg", tmp_path / "ddpg"], tmp_path / "fig6.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_moving_mean_by_hand():
+    from services.trainer.plot import moving_mean, window_for
+
+    m = moving_mean(np.array([1.0, 2.0, 6.0, 3.0, 0.0]), 2)
+    np.testing.assert_allclose(m, [np.nan, 1.5, 4.0, 4.5, 1.5])  # trailing, never cumulative
+    m = moving_mean(np.array([1.0, 2.0, 6.0, 3.0, 0.0]), 3)
+    np.testing.assert_allclose(m, [np.nan, np.nan, 3.0, 11 / 3, 3.0])
+    assert np.isnan(moving_mean(np.arange(3.0), 4)).all()
+    assert window_for(1000, 50) == 50 and window_for(44, 50) == 11 and window_for(2, 50) == 1
+
+
+def _fig(runs):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from services.trainer.plot import figure6_figure, read_log
+
+    fig = figure6_figure([read_log(r) for r in runs], 50)
+    fig.canvas.draw()
+    return fig
+
+
+def test_figure6_title_fits_and_the_evaluation_panel_shows_every_evaluation(tmp_path):
+    import matplotlib.pyplot as plt
+
+    _fake_run(tmp_path / "a0", "oddpg", 0, 0.8, evals=(0.4,), n_episodes=44)  # one periodic evaluation
+    fig = _fig([tmp_path / "a0"])
+    try:
+        box, page = fig._suptitle.get_window_extent(), fig.bbox
+        assert page.x0 <= box.x0 and box.x1 <= page.x1 and box.y1 <= page.y1  # not cut at the edges
+        assert "moving mean over 11 episodes" in fig.get_suptitle()  # the window it used, said
+        ev = fig.axes[2]
+        pts = {(float(x), float(y)) for line in ev.get_lines() for x, y in zip(*line.get_data(), strict=True)
+               if line.get_marker() not in (None, "None", "")}
+        assert (1000.0, 0.4) in pts  # one evaluation is a marked point, not an invisible one-point line
+        reward = fig.axes[0].get_lines()[1].get_ydata()  # the mean over the last 11 episodes (ret = episode index)
+        assert np.isnan(reward[:10]).all() and reward[10] == pytest.approx(5.0) and reward[43] == pytest.approx(38.0)
+    finally:
+        plt.close(fig)
+    _fake_run(tmp_path / "b0", "ddpg", 0, None, evals=(), n_episodes=44)  # no evaluation at all: said so
+    fig = _fig([tmp_path / "b0"])
+    try:
+        assert any("no evaluation" in t.get_text() for t in fig.axes[2].texts)
+    finally:
+        plt.close(fig)
 
 
 @pytest.mark.parametrize("args", [["train", "local", "--algo", "sac"], ["train", "local", "--steps", "0"],
@@ -196,28 +295,56 @@ def test_random_starts_for_training_only():
         env.close()
 
 
-def test_model_card_says_how_the_weights_were_trained(tmp_path):
-    from services.trainer.ship import ship
-
-    run = tmp_path / "run"
-    run.mkdir()
-    train_cfg = {"algo": "oddpg", "goals": "line_of_sight", "starts": "random", "eval_episodes": 100,
+def _shippable_run(d: Path, algo: str, weights: Path, final_extra: dict | None = None) -> Path:
+    d.mkdir(parents=True)
+    train_cfg = {"algo": algo, "goals": "line_of_sight", "starts": "random", "eval_episodes": 100,
                  "init": "services/local_controller/weights/oddpg.safetensors"}
-    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in [
-        {"type": "config", "algo": "oddpg", "train": train_cfg, "algo_config": {}},
+    (d / "log.jsonl").write_text("\n".join(json.dumps(r) for r in [
+        {"type": "config", "algo": algo, "train": train_cfg, "algo_config": {}},
         {"type": "eval", "step": 5000, "wall": 60.0, "success_rate": 0.9, "collision_rate": 0.1, "timeout_rate": 0.0},
     ]) + "\n")
-    (run / "eval.json").write_text(json.dumps({
-        "controller": "oddpg", "episodes": 200, "success_rate": 0.92, "collision_rate": 0.08, "timeout_rate": 0.0,
-        "train_steps": 5000, "train_wall_s": 60.0, "best_step": 5000, "seed": 0, "world": "arena_dynamic",
-        "goals": "line_of_sight"}))
-    (run / "weights.safetensors").write_bytes(b"x")
+    (d / "eval.json").write_text(json.dumps({
+        "controller": algo, "episodes": 200, "success_rate": 0.92, "collision_rate": 0.08, "timeout_rate": 0.0,
+        "pid_share": 0.25, "train_steps": 5000, "train_wall_s": 60.0, "best_step": 5000, "seed": 0,
+        "world": "arena_dynamic", "goals": "line_of_sight", **(final_extra or {})}))
+    (d / "weights.safetensors").write_bytes(weights.read_bytes())
+    return d
+
+
+def test_model_card_says_how_the_weights_were_trained_and_exactly_what_runs(tmp_path):
+    from services.local_controller.oddpg import ODDPG, ODDPGConfig
+    from services.trainer.ship import ship
+
+    w = tmp_path / "oddpg.safetensors"
+    ODDPG(124, 2, [0.0, -1.0], [0.5, 1.0], ODDPGConfig(q_margin=-2.5)).save(w)
+    alone = {"controller": "oddpg-actor", "episodes": 200, "success_rate": 0.5, "collision_rate": 0.5,
+             "timeout_rate": 0.0, "pid_share": 0.0}
+    run = _shippable_run(tmp_path / "run", "oddpg", w, {"actor_alone": alone})
     ship(run, "oddpg_test", "agv train local ...", [], dest=tmp_path / "w")
     card = (tmp_path / "w" / "MODEL_CARD_oddpg_test.md").read_text()
     assert "a random reachable start, a target with a clear straight line per episode" in card
     assert "start from `oddpg.safetensors`" in card and "(100 targets each)" in card
     assert "--algo oddpg --weights services/local_controller/weights/oddpg_test.safetensors" in card
-    assert "| arena_dynamic | line_of_sight | oddpg | 200 | 92.0% | 8.0% | 0.0% |" in card
+    assert "| arena_dynamic | line_of_sight | oddpg | 200 | 92.0% | 8.0% | 0.0% | 25.0% |" in card
+    assert "| arena_dynamic | line_of_sight | oddpg-actor | 200 | 50.0% | 50.0% | 0.0% | 0.0% |" in card
+    # the margin is the shipped file's, and the actor-alone variant is named
+    assert "Q(s, a) > Q(s, p) - 2.5" in card and "`oddpg-actor` runs the same file's actor alone" in card
+
+    # ddpg and dqn: no PID, no Q-filter (ship used to say "the PID and the Q-filter are part of the controller")
+    from common.rl.ddpg import DDPG, DDPGConfig
+    from services.trainer.algos import LOCAL_ALGOS
+
+    DDPG(124, 2, [0.0, -1.0], [0.5, 1.0], DDPGConfig(hidden=(8,))).save(tmp_path / "d.safetensors")
+    LOCAL_ALGOS["dqn"](124, [0.0, -1.0], [0.5, 1.0], 0, 100, hidden=(8,)).save(tmp_path / "q.safetensors", {})
+    for algo, f, says in (("ddpg", "d", "`ddpg` = the actor alone, a = mu(s)"),
+                          ("dqn", "q", "`dqn` = argmax of the Q-network over the 15 (v, w) commands")):
+        ship(_shippable_run(tmp_path / f"run_{algo}", algo, tmp_path / f"{f}.safetensors"), f"{algo}_test", "",
+             [], dest=tmp_path / "w")
+        card = (tmp_path / "w" / f"MODEL_CARD_{algo}_test.md").read_text()
+        runs = next(line for line in card.splitlines() if line.startswith("- what runs:"))
+        assert says in runs and "no PID, no Q-filter" in runs, runs
+        assert "PID and the Q-filter are part" not in card and "Q-filter +" not in runs
+        assert "- command: `agv train local --algo " + algo in card  # written from the run's config
 
 
 ABLATION_FLAGS = ("--steps 1000000 --max-minutes 35 --hidden 128,128 --batch-size 128 --utd 1.0 "
@@ -234,7 +361,7 @@ def _train_call(monkeypatch, args):
     def fake_train(cfg, out, progress=True, **kw):
         calls.append((cfg, kw))
         return {"controller": cfg.algo, "episodes": 0, "success_rate": 0.0, "collision_rate": 0.0,
-                "timeout_rate": 0.0, "mean_steps_reached": 0.0}
+                "timeout_rate": 0.0, "mean_steps_reached": 0.0, "best_step": 0}
 
     monkeypatch.setattr(local_train, "train", fake_train)
     res = CliRunner().invoke(app, ["train", "local", *args])
@@ -242,16 +369,128 @@ def _train_call(monkeypatch, args):
     return calls[0]
 
 
+def _resolved(cfg, kw) -> dict:
+    """The algorithm config (as the weights' metadata holds it) that a run of ``cfg`` with ``kw`` trains:
+    the options train() resolves (algo_options), built by LOCAL_ALGOS, without an env."""
+    from services.local_controller.core import V_LIMITS, W_LIMITS
+    from services.trainer.local_train import algo_options
+
+    parts = LOCAL_ALGOS[cfg.algo](124, [V_LIMITS[0], W_LIMITS[0]], [V_LIMITS[1], W_LIMITS[1]], cfg.seed, cfg.steps,
+                                  batch_size=cfg.batch_size, **algo_options(cfg, **kw))
+    return json.loads(json.dumps(parts.config))  # tuples -> lists, as in the metadata
+
+
 @pytest.mark.parametrize("algo", ["oddpg", "ddpg"])
 def test_default_train_local_is_the_ablation_recipe(monkeypatch, algo):
     # the README's `agv train local --algo oddpg|ddpg --seed S` must be the run its ablation table reports
     plain = _train_call(monkeypatch, ["--algo", algo, "--seed", "3"])
     spelled = _train_call(monkeypatch, ["--algo", algo, "--seed", "3", *ABLATION_FLAGS.split()])
-    assert plain == spelled
+    assert plain[0] == spelled[0] and _resolved(*plain) == _resolved(*spelled)
     cfg, kw = plain
     assert (cfg.steps, cfg.max_minutes, cfg.utd, cfg.batch_size) == (1_000_000, 35.0, 1.0, 128)
-    assert (kw["hidden"], kw["n_step"], kw["noise"], kw["noise_std"]) == ((128, 128), 5, "ou", 0.25)
+    algo_cfg = _resolved(cfg, kw)
+    ddpg = algo_cfg["ddpg"] if algo == "oddpg" else algo_cfg
+    assert (ddpg["hidden"], ddpg["n_step"], ddpg["noise"], ddpg["noise_std"], ddpg["bc_weight"]) == (
+        [128, 128], 5, "ou", 0.25, 0.0)
+    assert (ddpg["gamma"], ddpg["actor_lr"], ddpg["critic_lr"], ddpg["tau"], ddpg["buffer_size"]) == (
+        0.99, 1e-3, 1e-3, 0.001, 20000)  # Table 1 stays the paper's
+    if algo == "oddpg":
+        assert (algo_cfg["floor_decay_steps"], algo_cfg["q_margin"], algo_cfg["floor_start"]) == (60_000, -3.0, 1.0)
 
+
+def test_recipe_names_the_registry_and_options_have_no_second_default():
+    from services.trainer import algos, recipe
+
+    assert recipe.LOCAL_ALGOS == tuple(algos.LOCAL_ALGOS)
+    for a in recipe.LOCAL_ALGOS:  # every recipe option is one the algorithm takes (no silent fallback)
+        algos.LOCAL_ALGOS[a](124, [0.0, -1.0], [0.5, 1.0], 0, 1000, **recipe.RECIPE.kwargs(a))
+    with pytest.raises(TypeError, match="unknown option"):
+        algos.LOCAL_ALGOS["ddpg"](124, [0.0, -1.0], [0.5, 1.0], 0, 1000, q_margin=1.0)  # oddpg's, not ddpg's
+    # an option left out is the algorithm config's default, not a literal in algos.py
+    from common.rl.ddpg import DDPGConfig
+    from services.local_controller.oddpg import ODDPGConfig
+
+    bare = algos.LOCAL_ALGOS["oddpg"](124, [0.0, -1.0], [0.5, 1.0], 0, 1000, floor_decay_steps=10).config
+    d, o = DDPGConfig(), ODDPGConfig()
+    assert (bare["ddpg"]["hidden"], bare["ddpg"]["batch_size"], bare["ddpg"]["noise_std"]) == (
+        d.hidden, d.batch_size, d.noise_std)
+    assert (bare["q_margin"], bare["floor_start"], bare["q_filter"]) == (o.q_margin, o.floor_start, o.q_filter)
+
+
+def _card_command(card: str) -> str | None:
+    for line in card.splitlines():
+        if line.startswith("- command: `") and line.rstrip().endswith("`"):
+            return line.split("`")[1]
+    return None
+
+
+def _card_train_config(card: str) -> dict:
+    block = card.split("## Configuration", 1)[1].split("```json", 1)[1].split("```", 1)[0]
+    return json.loads(block)["train"]
+
+
+def _diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The keys where two nested dicts differ, as 'key: a != b' (for a readable failure)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += _diff(x, y, f"{prefix}{k}.")
+        elif x != y:
+            out.append(f"{prefix}{k}: {x!r} != {y!r}")
+    return out
+
+
+def test_every_card_command_trains_its_weights_config(monkeypatch):
+    """Rerunning a shipped card's command trains the configuration its weights were trained with: the
+    command, parsed by `agv train local` today, gives the algorithm config in the file's metadata and the
+    loop config the card records."""
+    import shlex
+
+    from common.rl.io import load_weights
+    from services.local_controller.core import WEIGHTS_DIR
+
+    checked = []
+    for path in sorted(WEIGHTS_DIR.glob("*.safetensors")):
+        card = (WEIGHTS_DIR / f"MODEL_CARD_{path.stem}.md").read_text()
+        command = _card_command(card)
+        if not command:
+            continue
+        argv = shlex.split(command)
+        assert argv[:3] == ["agv", "train", "local"], (path.name, command)
+        cfg, kw = _train_call(monkeypatch, argv[3:])
+        _, meta = load_weights(path)
+        algo_cfg = _resolved(cfg, kw)
+        assert cfg.algo == meta["algo"] and cfg.seed == meta["seed"], path.name
+        want = meta["oddpg"] if meta["algo"] == "oddpg" else meta["config"]
+        assert algo_cfg == want, (path.name, _diff(algo_cfg, want))
+        recorded = {**_card_train_config(card), **meta.get("train", {})}
+        got = {k: getattr(cfg, k) for k in recorded}
+        assert got == recorded, (path.name, _diff(got, recorded))
+        checked.append(path.stem)
+    assert {"oddpg", "ddpg", "dqn", "oddpg_nobc"} <= set(checked)
+
+
+def test_ship_writes_a_command_that_reproduces_the_run(monkeypatch):
+    import shlex
+
+    from services.trainer.local_train import LocalTrainConfig, algo_options
+    from services.trainer.ship import train_command
+
+    cases = [
+        (LocalTrainConfig.for_algo("oddpg", seed=2, max_minutes=40.0, world="arena_dynamic", goals="line_of_sight",
+                                   eval_every=5000, init="services/local_controller/weights/oddpg.safetensors"),
+         {"bc_weight": 1.0, "q_margin": 0.0, "floor_start": 0.3, "twin_critic": True}),
+        (LocalTrainConfig.for_algo("ddpg", seed=1, utd=0.5, batch_size=64), {"noise": "gaussian", "n_step": 1}),
+        (LocalTrainConfig.for_algo("dqn", proximity_penalty=1.0), {"hidden": [64, 32]}),
+    ]
+    for cfg, given in cases:
+        opts = algo_options(cfg, **given)
+        command = train_command(dataclasses.asdict(cfg), json.loads(json.dumps(opts)), "runs/x")
+        back_cfg, back_kw = _train_call(monkeypatch, shlex.split(command)[3:])
+        assert back_cfg == cfg and _resolved(back_cfg, back_kw) == _resolved(cfg, given), command
+    with pytest.raises(ValueError, match="warmup"):  # a field no flag sets cannot be reproduced by a command
+        train_command(dataclasses.asdict(LocalTrainConfig(warmup=5)), {}, "runs/x")
 
 def test_dqn_default_keeps_its_shipped_update_ratio(monkeypatch):
     cfg, kw = _train_call(monkeypatch, ["--algo", "dqn"])
