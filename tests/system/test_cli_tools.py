@@ -27,7 +27,7 @@ HAND_PUBLISHER = textwrap.dedent("""
     s = zenoh.open(conf)
     payload = msgpack.packb({"_type": "Odometry", "_v": 1, "stamp": 12.5, "x": 1.25, "y": -0.5,
                              "theta": 0.75, "v": 0.3, "w": -0.1})
-    for _ in range(100):
+    for _ in range(800):  # 40 s: an `agv echo` starting on a loaded machine still meets it (killed at the end)
         s.put("agv/r0/odom", payload)
         time.sleep(0.05)
     s.close()
