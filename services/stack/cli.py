@@ -232,6 +232,8 @@ def missing_stack(session, keys) -> str:
     for service, word, command in STACK_PARTS:
         if any(n[0] == service and keys.robot in n[2] for n in nodes):
             continue
+        if service == "sim" and any(n[0] == "sim" for n in nodes):
+            continue  # one sim may drive several robots (--robots) and name only its first: trust it
         others = sorted({r for n in nodes if n[0] == service for r in n[2]})
         gone.append(f"no {word} ({command})" + (f", only one for {', '.join(others)}" if others else ""))
     if not gone:

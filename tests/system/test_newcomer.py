@@ -144,7 +144,8 @@ def _nodes(rendezvous, ns, services, robot="r0"):
 @pytest.mark.parametrize("alive, robot, said", [
     (("sim", "global_planner"), "r0", "no controller (agv controller) alive for robot r0"),
     (("sim",), "r0", "no planner (agv planner), no controller (agv controller) alive for robot r0"),
-    (("sim", "global_planner", "local_controller"), "r1", "no sim (agv sim), only one for r1"),
+    (("global_planner", "local_controller"), "r0", "no sim (agv sim) alive for robot r0"),
+    (("sim", "global_planner", "local_controller"), "r1", "no planner (agv planner), only one for r1"),
 ])
 def test_goal_wait_says_which_part_of_the_stack_is_missing(rendezvous, ns, alive, robot, said):
     """Liveliness tokens ({ns}/{robot}/alive/{service}/{id}) of stand-in nodes: `agv goal --wait`
