@@ -1000,7 +1000,8 @@ def _generate(family: str, seed: int, params: tuple[tuple[str, float | int], ...
     attempt = _BUILDERS[built](fp, rng)
     best: tuple[float, _Layout, World, Reach] | None = None
     tries = 0
-    for tries in range(1, ATTEMPTS + 1):
+    while tries < ATTEMPTS:
+        tries += 1
         lay = attempt(rng)
         w = parse_world(_raw(name, lay, []), source=name, default_name=name)
         r = _reach_of(w, VALID_MARGIN)

@@ -74,11 +74,14 @@ def test_eval_runs_a_scenario_file_in_a_generated_world(tmp_path):
     assert res["episodes"][0]["outcome"] in ("reached", "timeout")
 
 
-def test_training_refuses_benchmark_seeds_and_bad_gen_names():
+def test_training_refuses_benchmark_seeds_and_bad_gen_names(tmp_path):
     first = procgen.BENCHMARK_SEED_MIN
-    one_line_error(agv("train", "local", "--world", f"gen:clutter:seed={first}"), "reserved for the benchmark")
-    one_line_error(agv("train", "global", "--world", f"gen:office:seed={first + 1}"), "reserved for the benchmark")
-    one_line_error(agv("train", "local", "--world", "open8x8,gen:clutter:n=99"), "n=99 is outside 5..20")
+    # were a check broken, these would train: keep such a run to seconds, and out of the tree
+    short = ["--steps", "20", "--out", str(tmp_path / "run")]
+    local = [*short, "--max-minutes", "0.05", "--eval-every", "10", "--eval-episodes", "1", "--final-eval", "1"]
+    one_line_error(agv("train", "local", "--world", f"gen:clutter:seed={first}", *local), "reserved for the benchmark")
+    one_line_error(agv("train", "global", "--world", f"gen:office:seed={first + 1}", *short), "reserved for the benchmark")
+    one_line_error(agv("train", "local", "--world", "open8x8,gen:clutter:n=99", *local), "n=99 is outside 5..20")
 
 
 def test_demo_draws_its_goals_in_a_generated_world():

@@ -9,6 +9,7 @@ clears everything, and 4-connected flood fill, so every point of a path between 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -87,7 +88,7 @@ def test_same_seed_same_world_other_seed_other_world(family):
     pg._generate.cache_clear()  # built again from nothing, not read from the cache
     b = [pg.generate(family, s, movers=2) for s in range(6)]
     assert a == b
-    assert len({(w.statics, w.start, w.movers) for w in a}) == 6
+    assert len({w.statics for w in a}) == 6  # the layouts differ, not only the movers
     assert pg.generate(family, 3) != pg.generate(family, 3, movers=1)
 
 
@@ -344,6 +345,6 @@ def test_gen_worlds_resolve_in_the_resolvers_the_commands_call(tmp_path):
     assert start == w.start[:2] and grid.width == round((w.bounds[2] - w.bounds[0]) / 0.05)
     goal = pg.valid_goals(w, 1, np.random.default_rng(0))[0]
     f = tmp_path / "s.json"
-    f.write_text('{"world": "%s", "time_limit": 5.0, "episodes": [{"start": [%r, %r, 0.0], "goal": [%r, %r], "seed": 0}]}'
-                 % (name, w.start[0], w.start[1], float(goal[0]), float(goal[1])))
+    f.write_text(json.dumps({"world": name, "time_limit": 5.0,
+                             "episodes": [{"start": [*w.start[:2], 0.0], "goal": [float(goal[0]), float(goal[1])], "seed": 0}]}))
     assert load_world(load_scenarios(f).world) == w
