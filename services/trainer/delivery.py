@@ -25,6 +25,7 @@ from common.messages import ExperienceBatch
 
 MAX_STREAMS_PER_ACTOR = 8   # older streams (dead actor processes) are forgotten; their holes stay lost
 MAX_OUT_OF_ORDER = 100_000  # seqs held above a hole; beyond this the hole is given up as lost
+MAX_RESEND_WAIT = 30.0      # s: stalled resends back off (doubling) up to this (or resend_after)
 
 
 @dataclass
@@ -157,6 +158,8 @@ class Outbox:
         self.sessions = 0            # trainer sessions seen
         self.resent = 0
         self._progress = 0.0         # when acks last advanced (or the outbox last went from empty to not)
+        self._wait = self.resend_after  # the stall resends back off while nothing is acknowledged
+        self._next_try = 0.0
 
     def __len__(self) -> int:
         return len(self._items)
@@ -187,17 +190,22 @@ class Outbox:
         if durable > self.acked:
             self.acked = durable
             self._progress = now
+            self._wait, self._next_try = self.resend_after, 0.0
             while self._items and next(iter(self._items)) <= durable:
                 self._items.popitem(last=False)
         return new_session and bool(self._items)
 
     def due(self, now: float, everything: bool = False) -> list[ExperienceBatch]:
         """Batches to send again: all (a new trainer session) or, when acks have not advanced for
-        ``resend_after`` s, those sent longer ago than that. They are marked as sent now."""
+        ``resend_after`` s, those sent longer ago than that; while acks stay stalled (no trainer at
+        all) the pause between such resends doubles, up to MAX_RESEND_WAIT. Marked as sent now."""
         if not self._items:
             return []
-        if not everything and now - self._progress < self.resend_after:
+        if not everything and (now - self._progress < self.resend_after or now < self._next_try):
             return []
+        if not everything:
+            self._next_try = now + self._wait
+            self._wait = min(2 * self._wait, max(MAX_RESEND_WAIT, self.resend_after))
         out = []
         for seq, (msg, sent) in self._items.items():
             if everything or now - sent >= self.resend_after:

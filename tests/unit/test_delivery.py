@@ -63,12 +63,14 @@ def test_outbox_acks_resends_and_bounds():
     assert not o.full() and o.acked == 0
     assert not o.on_ack("T1", 1, now=2.0) and [m.seq for m in o.due(2.0)] == []  # acks advance: no resend
     assert o.due(6.9) == [] and [m.seq for m in o.due(7.1)] == [2]  # stalled for 5 s: resend
-    assert o.due(8.0) == []  # just resent: not again before another 5 s
-    assert o.on_ack("T2", 1, now=9.0)  # a restarted trainer: everything held goes again at once
-    m = o.due(9.0, everything=True)
+    assert o.due(8.0) == [] and o.due(12.0) == []  # just resent: not again before another 5 s
+    assert [m.seq for m in o.due(12.2)] == [2]
+    assert o.due(20.0) == [] and [m.seq for m in o.due(22.3)] == [2]  # still stalled: the pause doubles
+    assert o.on_ack("T2", 1, now=23.0)  # a restarted trainer: everything held goes again at once
+    m = o.due(23.0, everything=True)
     assert [x.seq for x in m] == [2] and m[0].stream == 9 and m[0].acked == 1
-    o.on_ack("T2", 2, now=10.0)
-    assert len(o) == 0 and not o.on_ack("T3", 2, now=11.0)  # nothing held: nothing to resend
+    o.on_ack("T2", 2, now=24.0)
+    assert len(o) == 0 and not o.on_ack("T3", 2, now=25.0)  # nothing held: nothing to resend
     with pytest.raises(ValueError):
         Outbox(1, capacity=0)
 
