@@ -1,14 +1,21 @@
 """Simulator throughput, printed as JSON (nothing else on stdout).
 
-1. In-process ``AgvNavEnv`` steps/s with 360 beams, next to bare ``rayTestBatch`` scans/s on the
-   same world in the same run: the same rays (recorded robot poses, movers where they were), only
-   the ray call timed. Target: env rate >= 70% of the bare scan rate.
+1. In-process ``AgvNavEnv`` steps/s with 360 beams, once per lidar caster (``fast``, the exact 2-D
+   cast of services/sim/lidar2d.py, and ``pybullet``, rayTestBatch), the same seeded episodes and
+   actions for both, interleaved in rounds so that the machine's load falls on both alike. Next to
+   them, in the same run, the bare casters on the same rays (the recorded poses, the movers where
+   they were), only the cast timed: bare ``rayTestBatch`` scans/s, and the bare numpy 2-D cast
+   (``Lidar2D.cast``, the bare limit for a 2-D world). Target: each env >= 0.9 x the bare caster it
+   uses. Rates come from the total time (mean) and from the median time per step or cast (robust
+   to a busy machine); each is given with its ratios.
 2. Lockstep steps/s over zenoh (an ``agv sim --clock lockstep`` process + the scripted controller
    process, ``services.sim.scripted``), next to the same steps in-process (``SimRunner.lockstep``
    with the same seed and commands). Target: >= 50%.
 
-Usage: ``python bench/sim.py [--world arena_dynamic] [--env-steps 3000] [--lockstep-steps 2000]``.
-Loopback only: the zenoh processes meet on a free 127.0.0.1 port.
+Usage: ``python bench/sim.py [--world arena_dynamic] [--env-steps 3000] [--lockstep-steps 2000]
+[--profile N]`` (``--lockstep-steps 0`` skips part 2; ``--profile N`` prints where N env steps of
+each caster spend their time to stderr). Loopback only: the zenoh processes meet on a free
+127.0.0.1 port.
 """
 
 from __future__ import annotations
@@ -35,48 +42,115 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def bench_env(world: str, steps: int, seed: int = 0) -> dict:
-    from services.sim.core import PLANE_Z
+CASTERS = ("fast", "pybullet")
+
+
+def _rates(times: list[float]) -> tuple[float, float]:
+    """(calls/s from the total time, calls/s from the median time)."""
+    return len(times) / sum(times), 1.0 / float(np.median(times))
+
+
+def bench_env(world: str, steps: int, seed: int = 0, rounds: int = 6) -> dict:
+    from services.sim.core import PLANE_Z, LidarConfig
     from services.sim.env import AgvNavEnv
 
-    env = AgvNavEnv(world, max_steps=500)
-    rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
-    poses: list[tuple[float, float, float, float]] = []
-    episodes = 0
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        _, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-        st = env.core.robots["r0"]
-        poses.append((st.x, st.y, st.theta, env.core.t))
-        if term or trunc:
-            env.reset()
-            episodes += 1
-    env_rate = steps / (time.perf_counter() - t0)
+    envs = {c: AgvNavEnv(world, max_steps=500, lidar=LidarConfig(caster=c)) for c in CASTERS}
+    rngs = {c: np.random.default_rng(seed) for c in CASTERS}  # the same actions for both
+    for env in envs.values():
+        env.reset(seed=seed)
+    wall: dict[str, list[float]] = {c: [] for c in CASTERS}
+    cpu = {c: 0.0 for c in CASTERS}
+    poses: dict[str, list[tuple[float, float, float, float]]] = {c: [] for c in CASTERS}
+    episodes = {c: 0 for c in CASTERS}
+    chunk = max(steps // rounds, 1)
+    for r in range(rounds):
+        for c in (CASTERS if r % 2 == 0 else CASTERS[::-1]):  # alternate who goes first
+            env, rng, times, trail = envs[c], rngs[c], wall[c], poses[c]
+            st = env.core.robots["r0"]
+            c0 = time.process_time()
+            for _ in range(chunk):
+                a = rng.uniform(env.action_space.low, env.action_space.high)
+                t0 = time.perf_counter()
+                _, _, term, trunc, _ = env.step(a)
+                if term or trunc:
+                    env.reset()
+                    episodes[c] += 1
+                times.append(time.perf_counter() - t0)
+                trail.append((st.x, st.y, st.theta, env.core.t))
+            cpu[c] += time.process_time() - c0
+    same_path = poses["fast"] == poses["pybullet"]  # the scans differ, the kinematics do not
 
-    # bare: the same rays from the same poses with the movers where they were, timing only the call
-    core, p = env.core, env.core.p
-    lc = core.lidar_cfg
+    # bare: the same rays from the same poses with the movers where they were, timing only the cast
+    core, fast = envs["pybullet"].core, envs["fast"].core.lidar2d
+    p, lc = core.p, core.lidar_cfg
     angles, r0 = lc.angles(), core._r0
-    ray_time = 0.0
-    for x, y, th, t in poses:
+    st = core.robots["r0"]
+    bare: dict[str, list[float]] = {c: [] for c in CASTERS}
+    bare_cpu = {c: 0.0 for c in CASTERS}
+    for x, y, th, t in poses["pybullet"]:
         core.t = t
         core._place_movers()
-        st = core.robots["r0"]
         st.x, st.y, st.theta = x, y, th
         core._place_robot(st)
+        core._sync_all()  # pybullet's bodies are moved only where something reads them
         a = th + angles
         c, s = np.cos(a), np.sin(a)
         frm = np.stack([x + r0 * c, y + r0 * s, np.full_like(c, PLANE_Z)], 1)
         to = np.stack([x + lc.range_max * c, y + lc.range_max * s, np.full_like(c, PLANE_Z)], 1)
-        t1 = time.perf_counter()
+        movers = list(core.mover_xy)
+        c0, t0 = time.process_time(), time.perf_counter()
         p.rayTestBatch(frm, to, physicsClientId=core.cid)
-        ray_time += time.perf_counter() - t1
-    env.close()
-    bare_rate = len(poses) / ray_time
-    return {"world": world, "beams": lc.n_beams, "steps": steps, "episodes": episodes,
-            "env_steps_per_s": round(env_rate, 1), "bare_raytest_scans_per_s": round(bare_rate, 1),
-            "ratio": round(env_rate / bare_rate, 3), "target_ratio": 0.7}
+        t1, c1 = time.perf_counter(), time.process_time()
+        fast.cast(x, y, th, movers)
+        t2, c2 = time.perf_counter(), time.process_time()
+        bare["pybullet"].append(t1 - t0)
+        bare["fast"].append(t2 - t1)
+        bare_cpu["pybullet"] += c1 - c0
+        bare_cpu["fast"] += c2 - c1
+    for env in envs.values():
+        env.close()
+    n = len(poses["pybullet"])
+    out: dict = {"world": world, "beams": lc.n_beams, "steps_per_caster": n, "rounds": rounds,
+                 "episodes": episodes, "same_trajectory": same_path, "target_ratio": 0.9}
+    for c in CASTERS:
+        env_mean, env_med = _rates(wall[c])
+        bare_mean, bare_med = _rates(bare[c])
+        out[c] = {"env_steps_per_s": round(env_mean, 1), "bare_scans_per_s": round(bare_mean, 1),
+                  "ratio": round(env_mean / bare_mean, 3),
+                  "median": {"env_steps_per_s": round(env_med, 1), "bare_scans_per_s": round(bare_med, 1),
+                             "ratio": round(env_med / bare_med, 3)},
+                  "cpu_time": {"env_steps_per_s": round(n / cpu[c], 1), "bare_scans_per_s": round(n / bare_cpu[c], 1),
+                               "ratio": round(bare_cpu[c] / cpu[c], 3)}}
+    out["bare_raytest_scans_per_s"] = out["pybullet"]["bare_scans_per_s"]
+    out["bare_numpy2d_scans_per_s"] = out["fast"]["bare_scans_per_s"]
+    out["fast_vs_pybullet"] = {
+        "env": round(out["fast"]["env_steps_per_s"] / out["pybullet"]["env_steps_per_s"], 2),
+        "bare": round(out["fast"]["bare_scans_per_s"] / out["pybullet"]["bare_scans_per_s"], 2),
+        "env_fast_vs_bare_raytest": round(out["fast"]["env_steps_per_s"] / out["pybullet"]["bare_scans_per_s"], 2)}
+    return out
+
+
+def profile_env(world: str, steps: int, seed: int = 0, top: int = 18) -> None:
+    """Where env steps spend their time (cProfile, to stderr), per caster."""
+    import cProfile
+    import pstats
+
+    from services.sim.env import AgvNavEnv
+
+    for c in CASTERS:
+        env = AgvNavEnv(world, max_steps=500, lidar=c)
+        rng = np.random.default_rng(seed)
+        env.reset(seed=seed)
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(steps):
+            _, _, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+            if term or trunc:
+                env.reset()
+        prof.disable()
+        env.close()
+        print(f"== {c}: {steps} env steps", file=sys.stderr)
+        pstats.Stats(prof, stream=sys.stderr).sort_stats("tottime").print_stats(top)
 
 
 def bench_lockstep(world: str, steps: int, seed: int = 3) -> dict:
@@ -120,8 +194,9 @@ def bench_lockstep(world: str, steps: int, seed: int = 3) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description="sim throughput benchmark (JSON on stdout)")
     ap.add_argument("--world", default="arena_dynamic")
-    ap.add_argument("--env-steps", type=int, default=3000)
-    ap.add_argument("--lockstep-steps", type=int, default=2000)
+    ap.add_argument("--env-steps", type=int, default=3000, help="env steps per caster")
+    ap.add_argument("--lockstep-steps", type=int, default=2000, help="0 skips the lockstep part")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile N env steps per caster (stderr)")
     a = ap.parse_args()
     from rich.console import Console
     from rich.table import Table
@@ -130,17 +205,32 @@ def main() -> None:
 
     pybullet()  # the build line goes to stderr, never into the JSON
     console = Console(stderr=True)
-    with console.status("env steps vs bare rayTestBatch ..."):
+    if a.profile:
+        profile_env(a.world, a.profile)
+    with console.status("env steps (fast, pybullet) vs the bare casters ..."):
         env_res = bench_env(a.world, a.env_steps)
-    with console.status("lockstep over zenoh vs in-process ..."):
-        lock_res = bench_lockstep(a.world, a.lockstep_steps)
-    t = Table(title="sim bench")
+    lock_res = None
+    if a.lockstep_steps > 0:
+        with console.status("lockstep over zenoh vs in-process ..."):
+            lock_res = bench_lockstep(a.world, a.lockstep_steps)
+    t = Table(title=f"sim bench ({a.world}; rates from the total time, median-based in brackets)")
     for c in ("measure", "rate (/s)", "baseline (/s)", "ratio", "target"):
         t.add_column(c)
-    t.add_row("env step (360 beams)", str(env_res["env_steps_per_s"]), str(env_res["bare_raytest_scans_per_s"]),
-              str(env_res["ratio"]), ">= 0.7")
-    t.add_row("lockstep over zenoh", str(lock_res["zenoh_lockstep_steps_per_s"]),
-              str(lock_res["in_process_lockstep_steps_per_s"]), str(lock_res["ratio"]), ">= 0.5")
+    for c in CASTERS:
+        r = env_res[c]
+        t.add_row(f"env step, {c} lidar vs its bare cast", f"{r['env_steps_per_s']} [{r['median']['env_steps_per_s']}]",
+                  f"{r['bare_scans_per_s']} [{r['median']['bare_scans_per_s']}]",
+                  f"{r['ratio']} [{r['median']['ratio']}]", ">= 0.9")
+    fv = env_res["fast_vs_pybullet"]
+    t.add_row("bare numpy 2-D cast vs bare rayTestBatch", str(env_res["bare_numpy2d_scans_per_s"]),
+              str(env_res["bare_raytest_scans_per_s"]), str(fv["bare"]), "")
+    t.add_row("env step, fast vs pybullet lidar", str(env_res["fast"]["env_steps_per_s"]),
+              str(env_res["pybullet"]["env_steps_per_s"]), str(fv["env"]), "")
+    t.add_row("env step (fast) vs bare rayTestBatch", str(env_res["fast"]["env_steps_per_s"]),
+              str(env_res["bare_raytest_scans_per_s"]), str(fv["env_fast_vs_bare_raytest"]), ">= 0.9")
+    if lock_res:
+        t.add_row("lockstep over zenoh", str(lock_res["zenoh_lockstep_steps_per_s"]),
+                  str(lock_res["in_process_lockstep_steps_per_s"]), str(lock_res["ratio"]), ">= 0.5")
     console.print(t)
     emit({"env": env_res, "lockstep": lock_res, "cpu_count": os.cpu_count()})
 

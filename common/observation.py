@@ -44,7 +44,9 @@ def bin_scan(ranges: np.ndarray, cfg: ObservationConfig = ObservationConfig()) -
     if r.shape != (cfg.n_beams,):
         raise ValueError(f"expected {cfg.n_beams} beams, got shape {r.shape}")
     r = np.where(np.isfinite(r) & (r <= cfg.d_max), r, cfg.d_max)
-    bins = r.reshape(cfg.n_bins, cfg.beams_per_bin).mean(axis=1)
+    # sum / n is np.mean's own arithmetic (a float32 sum, one division): the same bits, without
+    # mean's Python-level wrapper (a tenth of an env step's non-lidar time)
+    bins = r.reshape(cfg.n_bins, cfg.beams_per_bin).sum(axis=1) / cfg.beams_per_bin
     return (bins / cfg.d_max).astype(np.float32)
 
 

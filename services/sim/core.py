@@ -268,6 +268,7 @@ class SimCore:
         self.odom_noise = odom_noise
         self.p = pybullet()
         self.cid = self.p.connect(self.p.DIRECT)
+        self._pending: dict[int, tuple[list[float], tuple[float, ...]]] = {}  # body -> pose not yet in pybullet
         self.t, self._t_ns = 0.0, 0
         self.seed = seed
         self._grid: Grid | None = None
@@ -310,6 +311,7 @@ class SimCore:
         self._mover_extent = [_extent(m.shape) for m in self.movers]
         self._mover_yaw = [m.shape.yaw if isinstance(m.shape, BoxShape) else 0.0 for m in self.movers]
         self._mover_z = [_z(m.shape) for m in self.movers]
+        self._mover_quat = [_quat(yaw) for yaw in self._mover_yaw]
         self.mover_xy = [m.waypoints[0] for m in self.movers]
         for m in self.movers:
             x, y = m.waypoints[0]
@@ -379,16 +381,26 @@ class SimCore:
         self.robots[robot].goal = None if goal is None else (float(goal[0]), float(goal[1]))
 
     def _place_robot(self, st: RobotState) -> None:
-        self.p.resetBasePositionAndOrientation(st.body, [st.x, st.y, PLANE_Z],
-                                               [0, 0, 0, 1], physicsClientId=self.cid)
+        # pybullet's copy of a pose is read only by contact tests and rayTestBatch, which sync the
+        # bodies they use first (_sync): a step moves no body in pybullet that nothing tests
+        self._pending[st.body] = ([st.x, st.y, PLANE_Z], (0.0, 0.0, 0.0, 1.0))
 
     def _place_movers(self) -> None:
-        p, cid = self.p, self.cid
         for i, tr in enumerate(self._tracks):
             x, y = tr.position(self.t)
             self.mover_xy[i] = (x, y)
-            p.resetBasePositionAndOrientation(self._mover_bodies[i], [x, y, self._mover_z[i]], _quat(self._mover_yaw[i]),
-                                              physicsClientId=cid)
+            self._pending[self._mover_bodies[i]] = ([x, y, self._mover_z[i]], self._mover_quat[i])
+
+    def _sync(self, body: int) -> int:
+        """Move one body to its pending pose (if any) in pybullet; returns the body."""
+        pose = self._pending.pop(body, None)
+        if pose is not None:
+            self.p.resetBasePositionAndOrientation(body, pose[0], pose[1], physicsClientId=self.cid)
+        return body
+
+    def _sync_all(self) -> None:
+        for body in list(self._pending):
+            self._sync(body)
 
     # ------------------------------------------------------------------ stepping
     def command(self, robot: str, v: float, w: float) -> None:
@@ -465,15 +477,16 @@ class SimCore:
         for (x0, y0, x1, y1), body in zip(self._static_aabb, self.static_bodies):
             gx = x0 - x if x < x0 else (x - x1 if x > x1 else 0.0)
             gy = y0 - y if y < y0 else (y - y1 if y > y1 else 0.0)
-            if gx * gx + gy * gy <= r2 and p.getClosestPoints(st.body, body, 0.0, physicsClientId=cid):
+            if gx * gx + gy * gy <= r2 and p.getClosestPoints(self._sync(st.body), body, 0.0, physicsClientId=cid):
                 return "static"
         for i, (mx, my) in enumerate(self.mover_xy):
             if math.hypot(mx - st.x, my - st.y) <= reach + self._mover_extent[i]:
-                if p.getClosestPoints(st.body, self._mover_bodies[i], 0.0, physicsClientId=cid):
+                if p.getClosestPoints(self._sync(st.body), self._sync(self._mover_bodies[i]), 0.0,
+                                      physicsClientId=cid):
                     return f"mover[{i}]"
         for other in self.robots.values():
             if other is not st and math.hypot(other.x - st.x, other.y - st.y) <= 2 * reach:
-                if p.getClosestPoints(st.body, other.body, 0.0, physicsClientId=cid):
+                if p.getClosestPoints(self._sync(st.body), self._sync(other.body), 0.0, physicsClientId=cid):
                     return other.name
         return ""
 
@@ -500,6 +513,7 @@ class SimCore:
         to = np.empty((n, 3))
         frm[:, 0], frm[:, 1], frm[:, 2] = st.x + r0 * c, st.y + r0 * s, z
         to[:, 0], to[:, 1], to[:, 2] = st.x + rmax * c, st.y + rmax * s, z
+        self._sync_all()
         hits = self.p.rayTestBatch(frm, to, physicsClientId=self.cid)
         # one C-level pass over the result tuples; a miss has hit fraction 1.0 (and object id -1)
         frac = np.fromiter(map(_FRACTION, hits), np.float64, n)
@@ -512,6 +526,7 @@ class SimCore:
         c, s = np.cos(ang), np.sin(ang)
         frm = np.stack([st.x + self._r0 * c, st.y + self._r0 * s, np.full_like(c, PLANE_Z)], 1)
         to = np.stack([st.x + lc.range_max * c, st.y + lc.range_max * s, np.full_like(c, PLANE_Z)], 1)
+        self._sync_all()
         return self.p.rayTestBatch(frm, to, physicsClientId=self.cid)
 
     # ------------------------------------------------------------------ queries

@@ -298,7 +298,8 @@ class AgvNavEnv(gym.Env):
         x, y, th = self.core.odom_pose("r0")
         v, w = st.odom_vw if st.odom is not None else (st.v, st.w)
         obs = self.obs_builder.build(x, y, th, v, w, self.goal)
-        return np.clip(obs, self.observation_space.low, self.observation_space.high)
+        # np.clip's semantics (NaN stays NaN) in two ufunc calls, without its Python-level wrapper
+        return np.minimum(np.maximum(obs, self.observation_space.low, out=obs), self.observation_space.high, out=obs)
 
     def _info(self) -> dict[str, Any]:
         st = self.core.robots["r0"]

@@ -56,6 +56,14 @@ def _edges(boxes: Sequence[BoxShape]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return n, reach, ends
 
 
+_ROT = np.array([-1.0, 1.0])  # (v_y, v_x) * _ROT = rot(v)
+
+
+def _rot(v: np.ndarray) -> np.ndarray:
+    """v turned 90 degrees counterclockwise: (-v_y, v_x), so that cross(v, d) = rot(v) . d."""
+    return np.stack([-v[..., 1], v[..., 0]], -1)
+
+
 class Lidar2D:
     """Casts one robot's beams against the statics, the movers and the other robots of a world.
 
@@ -63,6 +71,11 @@ class Lidar2D:
     centre) and ``range_max`` where it ends. ``movers`` are the movers' shapes (box or cylinder) in
     world order; their positions are given per cast. ``n_others`` robots of ``robot_radius`` (the
     other robots of a multi-robot world) are given per cast too.
+
+    Box edges are kept as the rows a cast multiplies the beam directions with: ``_q[0]`` the outward
+    normal n, ``_q[1]`` rot(a) and ``_q[2]`` -rot(b) for the end points a, b, and ``_off`` = n . a.
+    From a robot at c, rot(a - c) . d = cross(a - c, d) and (-rot(b - c)) . d = cross(d, b - c), so
+    one subtraction of rot(c) and one matrix product give every test of every edge.
     """
 
     def __init__(self, statics: Sequence[Shape], movers: Sequence[Shape], angles: np.ndarray,
@@ -73,6 +86,7 @@ class Lidar2D:
         self.r0, self.range_max = float(r0), float(range_max)
         if not 0.0 < self.r0 < self.range_max:
             raise ValueError(f"need 0 < r0 < range_max, got {r0}, {range_max}")
+        self._inv_r0 = 1.0 / self.r0
         # [2, beams]: the beam directions in the robot frame, rotated per cast
         self._dirs = np.stack([np.cos(self.angles), np.sin(self.angles)])
         # a fan within the open front half-plane (LidarConfig's 180 degrees: +-89.75) lets a cast
@@ -86,13 +100,20 @@ class Lidar2D:
         self._mover_circle = [i for i, m in enumerate(movers) if isinstance(m, CylinderShape)]
         if len(self._mover_box) + len(self._mover_circle) != len(movers):
             raise TypeError("movers must be BoxShape or CylinderShape")
-        # box edges: the statics' first, then the box movers' (whose offsets and ends move per cast)
-        all_boxes = boxes + [movers[i] for i in self._mover_box]  # type: ignore[misc]
-        self._n, self._reach, self._ends_local = _edges(all_boxes)
+        # box edges: the statics' (in place) first, then the box movers' (about their centres, moved
+        # per cast)
+        all_boxes: list[BoxShape] = boxes + [movers[i] for i in self._mover_box]  # type: ignore[misc]
+        n, reach, ends = _edges(all_boxes)
+        centre4 = np.repeat(np.array([(b.cx, b.cy) for b in boxes] + [(0.0, 0.0)] * len(self._mover_box),
+                                     np.float64).reshape(-1, 2), 4, axis=0)
+        a, b = ends[:, 0] + centre4, ends[:, 1] + centre4
+        self._q = np.stack([n, _rot(a), -_rot(b)])  # [3, edges, 2]
+        self._off = reach + (n * centre4).sum(axis=1)
         self._ne_static = 4 * len(boxes)
-        self._off = self._reach.copy()
-        self._ends = self._ends_local.copy()
-        self._move_edges(0, np.array([(b.cx, b.cy) for b in all_boxes], np.float64).reshape(-1, 2))
+        self._q_mover = self._q[:, self._ne_static:].copy()  # the box movers' rows about their centres
+        self._off_mover = self._off[self._ne_static:].copy()
+        self._edge_mover = np.repeat(np.arange(len(self._mover_box)), 4)  # mover box of each mover edge
+        self._box_xy = np.zeros((len(self._mover_box), 2))
         # circles: statics, then the round movers, then the other robots
         radii = [c.radius for c in circles] + [movers[i].radius for i in self._mover_circle]  # type: ignore[union-attr]
         radii += [float(robot_radius)] * int(n_others)
@@ -107,16 +128,16 @@ class Lidar2D:
         self._nc_movers = len(self._mover_circle)
         self.n_others = int(n_others)
 
-    def _move_edges(self, first: int, centres: np.ndarray) -> None:
-        """Put the boxes whose edges start at edge ``first`` at ``centres`` [boxes, 2]."""
-        c4 = np.repeat(centres, 4, axis=0)  # each box's centre, once per edge
-        self._off[first:] = self._reach[first:] + (self._n[first:] * c4).sum(axis=1)
-        self._ends[first:] = self._ends_local[first:] + c4[:, None, :]
-
     # ------------------------------------------------------------------ per cast
     def _place(self, movers_xy: Sequence[tuple[float, float]], others_xy: Sequence[tuple[float, float]]) -> None:
         if self._mover_box:
-            self._move_edges(self._ne_static, np.array([movers_xy[i] for i in self._mover_box], np.float64))
+            self._box_xy[:] = [movers_xy[i] for i in self._mover_box]
+            c = self._box_xy[self._edge_mover]  # [edges, 2]: each mover edge's box centre
+            rc = c[:, ::-1] * _ROT  # rot(c)
+            k = self._ne_static
+            np.add(self._q_mover[1], rc, out=self._q[1, k:])  # rot(a + c) = rot(a) + rot(c)
+            np.subtract(self._q_mover[2], rc, out=self._q[2, k:])
+            np.add(self._off_mover, (self._q_mover[0] * c).sum(axis=1), out=self._off[k:])
         k = self._nc_static
         if self._mover_circle:
             self._cxy[k:k + self._nc_movers] = [movers_xy[i] for i in self._mover_circle]
@@ -133,7 +154,7 @@ class Lidar2D:
         self._place(movers_xy, others_xy)
         ct, st = math.cos(theta), math.sin(theta)
         d = np.array([[ct, -st], [st, ct]]) @ self._dirs  # [2, beams]: world-frame directions
-        t = self._edges_hit(x, y, ct, st, d) if self._off.size else np.full(d.shape[1], _NO_HIT)
+        t = self._edges_hit(x, y, ct, st, d)
         if self._cR2.size:
             np.minimum(t, self._circles_hit(x, y, d), out=t)
         t[t > self.range_max] = _NO_HIT
@@ -146,30 +167,29 @@ class Lidar2D:
         A beam from outside a convex box enters it through an edge whose outward normal faces the
         robot centre, so only those (one or two per box) are tested; a box around the robot centre
         has none (pybullet does not see a shape from inside either). A beam d hits such an edge iff
-        it points into the wedge between the edge's ends a, b (cross(a, d) >= 0 and cross(d, b) >= 0),
-        at t = gap / (d . -n), gap being the robot centre's distance from the edge's line."""
-        c = np.array([x, y])
-        gap = self._n @ c - self._off
-        rel = self._ends - c  # [edges, 2 ends, 2]
-        keep = (gap > 0.0) & (gap <= self.range_max)
-        if self._front_only:  # an edge with both ends behind the robot is out of every beam's way
-            h = np.array([ct, st])
-            keep &= (rel @ h).max(axis=1) > 0.0
+        it points into the wedge between the edge's ends a, b (cross(a - c, d) >= 0 and
+        cross(d, b - c) >= 0), at t = gap / (d . -n), gap being the robot centre's distance from the
+        edge's line; the nearest has the largest 1/t = d . (-n / gap)."""
+        q = self._q
+        gap = q[0] @ np.array([x, y]) - self._off
+        keep = gap > 0.0
+        if self._front_only:
+            # an edge with both ends behind the robot (a . h and b . h below c . h) is out of every
+            # beam's way: with rh = rot(h), a . h = rot(a) . rh and b . h = -(-rot(b)) . rh
+            f = q[1:] @ np.array([-st, ct])
+            ch = x * ct + y * st
+            keep &= (f[0] > ch) | (f[1] < -ch)
         idx = np.flatnonzero(keep)
         if not idx.size:
             return np.full(d.shape[1], _NO_HIT)
         m = idx.size
-        a, b = rel[idx, 0], rel[idx, 1]
-        w = np.empty((3 * m, 2))
-        # rows d . w: 1/t for the line (-n / gap), cross(a, d) = (-a_y, a_x) . d, cross(d, b) = (b_y, -b_x) . d
-        np.divide(self._n[idx], -gap[idx, None], out=w[:m])
-        w[m:2 * m, 0], w[m:2 * m, 1] = -a[:, 1], a[:, 0]
-        w[2 * m:, 0], w[2 * m:, 1] = b[:, 1], -b[:, 0]
-        u = w @ d  # [3 edges, beams]
+        w = q[:, idx] - np.array([[[0.0, 0.0]], [[-y, x]], [[y, -x]]])  # [3, m, 2]: -n, rot(a - c), -rot(b - c)
+        w[0] /= -gap[idx, None]
+        u = w.reshape(3 * m, 2) @ d  # [3 m, beams]: 1/t, cross(a - c, d), cross(d, b - c)
         inv_t = u[:m]
-        # within the wedge and entered at or after r0 (1/t <= 1/r0: else the start is inside the box)
-        ok = (np.minimum(u[m:2 * m], u[2 * m:]) >= 0.0) & (inv_t <= 1.0 / self.r0)
-        best = np.where(ok, inv_t, 0.0).max(axis=0)  # the nearest entry has the largest 1/t
+        # within the wedge, and entered at or after r0 (1/t <= 1/r0: else the start is inside the box)
+        ok = (np.minimum(u[m:2 * m], u[2 * m:]) >= 0.0) & (inv_t <= self._inv_r0)
+        best = np.where(ok, inv_t, 0.0).max(axis=0)
         with np.errstate(divide="ignore"):
             return 1.0 / best  # 1/0 = inf: no edge
 

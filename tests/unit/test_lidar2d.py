@@ -373,3 +373,39 @@ def test_agv_sim_takes_the_caster():
 
     res = CliRunner().invoke(app, ["sim", "--lidar", "gpu", "--world", "arena"])
     assert res.exit_code == 2 and "--lidar must be fast or pybullet" in res.output, res.output
+
+
+class EagerCore(SimCore):
+    """Moves pybullet's bodies at once, as the sim did before it synced them only where read."""
+
+    def _place_robot(self, st) -> None:
+        super()._place_robot(st)
+        self._sync_all()
+
+    def _place_movers(self) -> None:
+        super()._place_movers()
+        self._sync_all()
+
+
+def _episodes(steps: int) -> list[tuple]:
+    env = AgvNavEnv("arena_dynamic", max_steps=60, lidar="pybullet")
+    rng = np.random.default_rng(5)
+    out = [tuple(env.reset(seed=5)[0])]
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+        out.append((tuple(obs), r, term, trunc, info.get("outcome")))
+        if term or trunc:
+            out.append(tuple(env.reset()[0]))
+    env.close()
+    return out
+
+
+def test_bodies_synced_only_where_read_change_no_transition(monkeypatch):
+    """With the pybullet caster, a seeded run gives the same transitions whether pybullet's bodies
+    follow every pose at once or only before a contact test or a ray test reads them."""
+    lazy = _episodes(300)
+    monkeypatch.setattr("services.sim.env.SimCore", EagerCore)
+    eager = _episodes(300)
+    assert lazy == eager
+    outcomes = {t[4] for t in lazy if len(t) == 5}
+    assert {"collision", "timeout"} <= outcomes  # contacts (movers, walls) and long episodes were in it
