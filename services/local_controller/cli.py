@@ -50,6 +50,10 @@ def register(app: typer.Typer) -> None:
         from services.local_controller.node import ControllerNode, ControllerNodeConfig
 
         setup_logging(log_level)
+        from services.cliutil import weights_mismatch
+
+        if msg := weights_mismatch(weights, "controller", algo):
+            fail(msg)
         try:
             ctrl = make_controller(algo, weights)
         except ValueError as e:
