@@ -302,8 +302,8 @@ def test_bad_gen_names_are_world_errors(name, fragment):
 
 
 def test_gen_names_are_canonical_and_resolve_to_the_generated_world():
-    spec = pg.parse_gen_name("gen:warehouse:aisle=1:seed=12")
-    assert spec.name == "gen:warehouse:seed=12:aisle=1.0" == pg.gen_name("warehouse", 12, aisle=1.0)
+    spec = pg.parse_gen_name("gen:warehouse:pallets=2:aisle=1:seed=12")  # any order, ints for floats
+    assert spec.name == "gen:warehouse:seed=12:aisle=1.0:pallets=2" == pg.gen_name("warehouse", 12, pallets=2, aisle=1.0)
     assert load_world("gen:warehouse:seed=12:aisle=1.0") == pg.generate("warehouse", 12, aisle=1.0)
     assert load_world("gen:clutter") == pg.generate("clutter", 0)  # seed 0 unless given
     assert load_world("gen:clutter").name == "gen:clutter:seed=0"
