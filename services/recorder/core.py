@@ -110,6 +110,7 @@ class McapRecorder:
         # no compression: zstd/lz4 are optional extras of the mcap package and not installed
         self._writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.NONE)
         self._writer.start(profile=PROFILE, library="agvnav-recorder")
+        stream.flush()  # the magic and header on disk at once: a recorder killed early leaves an empty recording
         self.flush_period, self._clock = float(flush_period), clock
         self._last_flush = clock()
         self._unflushed = 0

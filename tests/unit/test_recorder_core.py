@@ -317,3 +317,10 @@ def test_corrupted_file_skips_bad_chunks_and_counts_them(tmp_path):
     records, report = core.read_recording_report(str(bad))
     assert report.bad_chunks == 1 and 0 < report.skipped_messages < 20 and report.exact
     assert report.messages + report.skipped_messages == n and {r.key for r in records} == {"agv/r0/odom"}
+
+
+def test_a_recorder_killed_before_any_message_leaves_an_empty_torn_recording(tmp_path):
+    path = tmp_path / "early.mcap"
+    core.McapRecorder(str(path))  # never closed
+    records, report = core.read_recording_report(str(path))
+    assert records == [] and report.torn and not report.corrupt
