@@ -106,7 +106,7 @@ def nav_cmd(
                       "lidar_noise": {"sigma": nav.LIDAR_NOISE_STD, "dropout": nav.LIDAR_DROPOUT},
                       "odom_noise": None if noise is None else {"velocity_error": noise.velocity_error,
                                                                 "drift_deg_s": noise.drift_deg_s},
-                      "seed_base": nav.SEED_BASE, "benchmark_seed_min": nav.procgen.BENCHMARK_SEED_MIN,
+                      "suite_sha256": nav.fingerprint(suite), "seed_base": nav.SEED_BASE, "benchmark_seed_min": nav.procgen.BENCHMARK_SEED_MIN,
                       "min_goal_distance": nav.MIN_GOAL_DISTANCE, "ground_truth_tol": nav.GROUND_TRUTH_TOL},
            "episodes_per_method": suite.n_episodes, "wall_s": round(wall, 1),
            "method_wall_s": {x.name: round(sum(r["wall_s"] for r in records if r["method"] == x.name), 1)

@@ -34,6 +34,8 @@ def test_the_suite_is_the_same_episodes_twice():
     _clear_caches()
     b = nav.build_suite(**FEW)
     assert a.to_json() == b.to_json()
+    assert nav.fingerprint(a) == nav.fingerprint(b)
+    assert nav.fingerprint(a) != nav.fingerprint(nav.build_suite(worlds_per_cell=1, episodes_per_world=1))
     assert a.n_episodes == 18 * 2 and len(a.cells) == 18
     # and the episodes are not all alike: distinct starts and goals across the worlds
     pairs = {(e.start, e.goal) for t in a.tasks for e in t.episodes}
@@ -150,6 +152,7 @@ def test_a_tiny_run_through_the_cli_writes_the_json_and_the_png(tmp_path):
     assert all(e["method"] == "astar+pid" and e["outcome"] in ("reached", "collision", "timeout", "no_path")
                for e in doc["episodes"])
     assert all(procgen.is_benchmark_seed(procgen.parse_gen_name(t["world"]).seed) for t in doc["suite"])
+    assert len(doc["config"]["suite_sha256"]) == 64
     png = (tmp_path / "bench_nav.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 

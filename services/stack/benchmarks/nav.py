@@ -263,6 +263,18 @@ def build_suite(families: Sequence[str] = FAMILIES, worlds_per_cell: int = FULL_
     return suite
 
 
+def fingerprint(suite: Suite) -> str:
+    """sha256 of the episodes and of every world's TOML: two runs compare only where it is equal (a
+    change to the generator changes the worlds of the same names)."""
+    import hashlib
+
+    h = hashlib.sha256(json.dumps(suite.to_json(), sort_keys=True).encode())
+    for t in suite.tasks:
+        spec = procgen.parse_gen_name(t.world)
+        h.update(procgen.world_to_toml(procgen.generate_info(spec.family, spec.seed, **dict(spec.params))).encode())
+    return h.hexdigest()
+
+
 # ---------------------------------------------------------------------------- methods
 
 
