@@ -12,10 +12,17 @@ and a Replan. Behaviour:
   the sim's acceleration limit a stop from 0.5 m/s takes 0.125 m;
 - spin recovery: when the safety cap holds the robot still but the waypoint lies off to a side,
   it turns toward it in place;
-- blocked: more than ``risk_threshold`` consecutive scans with min range <= ``d_collision`` (the
-  paper's collision-count threshold, eq. (3)), or no progress of ``progress_eps``
-  toward the current waypoint for ``no_progress_s`` -> stop, Replan(reason "blocked") with the laser
-  hits within ``replan_radius`` of the robot, state "planning" until new waypoints arrive;
+- stalled: more than ``risk_threshold`` consecutive scans with min range <= ``d_collision`` (the
+  paper's collision-count threshold, eq. (3)), no progress of ``progress_eps`` toward the current
+  waypoint for ``no_progress_s``, the safety cap holding the robot still (not turning) against
+  the controller's wish for ``held_s``, or a crawl (under ``crawl_dist`` in ``crawl_s`` within
+  ``crawl_near`` of a return) -> the recovery sequence (:mod:`recovery`: rotate, creep,
+  wait for a mover, replan; state "driving", detail "recovering: ..."), its commands under the same
+  safety stop, braking cap and mover shield as the controller's. Its replan step stops the robot
+  and sends Replan(reason "blocked") with the laser hits within ``replan_radius`` of the robot,
+  state "planning" until new waypoints arrive; when its rounds are spent the goal is "failed" with
+  detail "stalled: recovery exhausted (rotate n, creep n, wait n, replan n)". ``recovery=None``
+  replans at the first stall, as before;
 - a Path with status "no_path" (or no points) -> state "failed", zero command;
 - moving obstacles (``dynamic_avoidance``, on by default): every scan updates a
   :class:`~services.local_controller.movers.MoverTracker`; a command predicted to meet a mover
@@ -25,7 +32,7 @@ and a Replan. Behaviour:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,6 +41,13 @@ from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
 from common.observation import ObservationBuilder, ObservationConfig
 from services.local_controller.core import ControlInput, Controller, command_source
 from services.local_controller.movers import MoverShield, MoverTracker
+from services.local_controller.recovery import (
+    BEHAVIOURS,
+    Recovery,
+    RecoveryAction,
+    RecoveryConfig,
+    RecoveryInput,
+)
 
 
 @dataclass(frozen=True)
@@ -55,6 +69,16 @@ class FollowerConfig:
     status_period: float = 0.5      # s between periodic NavStatus while driving
     dt: float = 0.1
     dynamic_avoidance: bool = True  # track movers in the scan and keep out of their way
+    # the caps holding the robot still while the controller wants to go is a stall the no-progress
+    # rule took 10 s to see: at an aisle mouth it is the whole episode's time in a few replans
+    held_s: float = 2.0
+    # squeezed and crawling: within crawl_near of a return for crawl_s while covering under
+    # crawl_dist. A learned controller in a 1.0 m aisle can creep along a shelf at 0.05 m/s,
+    # progress enough for the no-progress rule, and use up the episode
+    crawl_s: float = 5.0
+    crawl_dist: float = 0.4
+    crawl_near: float = 0.6        # m: a robot centred in a 1.0 m aisle is 0.5 m from either side
+    recovery: RecoveryConfig | None = RecoveryConfig()  # None: replan at the first stall
 
 
 @dataclass(frozen=True)
@@ -80,15 +104,27 @@ class WaypointFollower:
         self._last_status = -math.inf
         self._changed = True
         self._last_scan_stamp = -math.inf
+        # the follower's safety rules bound what recovery may ask for, so it plans with the same ones
+        self.recovery = (Recovery(replace(cfg.recovery, robot_radius=cfg.robot_radius, front_stop=cfg.safety_min))
+                         if cfg.recovery is not None else None)
+        self._path_detail = ""
+        self._finished = {b: 0 for b in (*BEHAVIOURS, "exhausted")}  # recovery counts of earlier goals
         self._reset_counters(0.0)
 
     def new_episode(self) -> None:
         """Forget the scan stack and the mover tracks (the sim was reset)."""
         self.builder = ObservationBuilder(self.builder.cfg)
         self.tracker.reset()
+        self._finish_goal()  # a stall of the old run says nothing about this one (even for the same goal id)
+        if self.state == "driving":
+            self._set_state("driving", self._driving_detail())
 
     # ---- inputs -----------------------------------------------------------------------------
     def set_path(self, path: Path, stamp: float | None = None) -> None:
+        if self.recovery is not None:
+            if path.goal_id != self.goal_id:  # a new goal: a fresh sequence (counts kept in counters)
+                self._finish_goal()
+            self.recovery.cancel()  # a plan of the same goal (our replan): the sequence goes on
         self.goal_id = path.goal_id
         self.points = np.asarray(path.points, np.float32).reshape(-1, 2)
         self.index = 0
@@ -97,7 +133,8 @@ class WaypointFollower:
         if path.status == "no_path" or len(self.points) == 0:
             self._set_state("failed", f"planner: {path.status}")
         else:
-            self._set_state("driving", path.status)
+            self._path_detail = path.status
+            self._set_state("driving", self._driving_detail())
         self._reset_counters(path.stamp if stamp is None else stamp)
 
     def fail(self, detail: str) -> None:
@@ -109,10 +146,34 @@ class WaypointFollower:
         """The NavStatus due at ``stamp`` (only after a change, or periodically while driving)."""
         return self._status(stamp, odom)
 
+    @property
+    def counters(self) -> dict[str, int]:
+        """Recovery behaviours used over this follower's life, and goals given up ("exhausted")."""
+        now = self.recovery.counts if self.recovery is not None else {}
+        return {k: v + now.get(k, 0) for k, v in self._finished.items()}
+
+    def _finish_goal(self) -> None:
+        if self.recovery is None:
+            return
+        for k, v in self.recovery.counts.items():
+            self._finished[k] += v
+        self.recovery.new_goal()
+
     def _reset_counters(self, stamp: float) -> None:
         self.risk_count = 0
         self.best_dist = math.inf
         self.best_stamp = stamp
+        self._held_since: float | None = None
+        self._crawl: tuple[float, float, float] | None = None  # (stamp, x, y) the squeeze began at
+
+    def _recovery_note(self) -> str:
+        """What recovery has done for this goal, once it has done anything ("" before)."""
+        r = self.recovery
+        return f"recovery: {r.summary()}" if r is not None and any(r.counts.values()) else ""
+
+    def _driving_detail(self) -> str:
+        note = self._recovery_note()
+        return f"{self._path_detail}; {note}" if note else self._path_detail
 
     def _set_state(self, state: str, detail: str = "") -> None:
         if state != self.state or detail != self.detail:
@@ -135,33 +196,100 @@ class WaypointFollower:
         self._advance(odom)
         goal = self.points[-1]
         if self.index == len(self.points) - 1 and math.hypot(goal[0] - odom.x, goal[1] - odom.y) <= c.d_goal:
-            self._set_state("reached")
+            self._set_state("reached", self._recovery_note())
             return StepResult(zero, self._status(scan.stamp, odom))
         finite = ranges[np.isfinite(ranges)]
         min_r = float(finite.min()) if finite.size else math.inf
         # consecutive scans at collision risk (eq. (3)'s count): passing a wall is not being stuck
         self.risk_count = self.risk_count + 1 if min_r <= c.d_collision else 0
-        if self._blocked(scan.stamp, odom):
-            self._set_state("planning", "blocked")
-            return StepResult(zero, self._status(scan.stamp, odom), self._replan(scan, odom))
+        cr = self._crawl
+        if min_r > c.crawl_near or (cr is not None and math.hypot(odom.x - cr[1], odom.y - cr[2]) >= c.crawl_dist):
+            self._crawl = None  # in the open, or moving on well: not a crawl
+        if min_r <= c.crawl_near and self._crawl is None:
+            self._crawl = (scan.stamp, odom.x, odom.y)
+        rec = self.recovery
+        if rec is not None and rec.active:
+            done = self._recover(rec.step(self._recovery_input(scan, odom, ranges, movers)), scan, odom, ranges,
+                                 movers, zero)
+            if done is not None:
+                return done
+        elif self._blocked(scan.stamp, odom):
+            if rec is None:
+                self._set_state("planning", "blocked")
+                return StepResult(zero, self._status(scan.stamp, odom), self._replan(scan, odom))
+            done = self._recover(rec.stall(self._recovery_input(scan, odom, ranges, movers)), scan, odom, ranges,
+                                 movers, zero)
+            if done is not None:
+                return done
+        elif rec is not None:
+            rec.moved(self.distance_to_goal(odom))
         v, w = self._command(scan, odom, ranges)
         own = (v, w)  # the controller's command: what follows may change it (Twist.source says so)
         if c.safety_stop:
             wanted = v
-            if self._front_min(scan, ranges) < c.safety_min:
-                v = 0.0  # hard stop of forward motion; rotation in place is still allowed
-            else:
-                v = min(v, self._braking_speed(scan, ranges))
+            v = self._safety_cap(scan, ranges, v)
             if wanted - v > 0.05 and v < 0.05:
                 w = self._spin_recovery(odom, w)
+            # held still against the controller's wish, and not turning out of it either: a stall
+            held = wanted - v > 0.02 and v < 0.05 and abs(w) < 0.25
+            if not held:
+                self._held_since = None
+            elif self._held_since is None:
+                self._held_since = scan.stamp
+        v, w = self._shielded(v, w, odom, movers)
+        src = command_source(own, (v, w), self.controller.last_source)
+        return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source=src), self._status(scan.stamp, odom))
+
+    def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float) -> float:
+        if self._front_min(scan, ranges) < self.cfg.safety_min:
+            return 0.0  # hard stop of forward motion; rotation in place is still allowed
+        return min(v, self._braking_speed(scan, ranges))
+
+    def _shielded(self, v: float, w: float, odom: Odometry, movers) -> tuple[float, float]:
+        c = self.cfg
         trail = self.tracker.trail() if c.dynamic_avoidance else np.zeros((0, 3))
         if movers or len(trail):
             static = self.tracker.points[~self.tracker.moving_mask]
             goal = (float(self.points[-1][0]), float(self.points[-1][1]))
             v, w = self.shield.filter((v, w), (odom.x, odom.y, odom.theta), (odom.v, odom.w), movers, static,
                                       trail, goal)
-        src = command_source(own, (v, w), self.controller.last_source)
-        return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source=src), self._status(scan.stamp, odom))
+        return v, w
+
+    # ---- recovery ---------------------------------------------------------------------------
+    def _recovery_input(self, scan: LaserScan, odom: Odometry, ranges: np.ndarray, movers) -> RecoveryInput:
+        ang = scan.angle_min + scan.angle_increment * np.arange(ranges.shape[0])
+        ok = np.isfinite(ranges) & (ranges < scan.range_max)
+        pts = np.stack([ranges[ok] * np.cos(ang[ok]), ranges[ok] * np.sin(ang[ok])], axis=1).astype(np.float64)
+        p = self.points[self.index]
+        bearing = wrap_angle(math.atan2(p[1] - odom.y, p[0] - odom.x) - odom.theta)
+        return RecoveryInput(stamp=scan.stamp, pose=(odom.x, odom.y, odom.theta), points=pts, bearing=bearing,
+                             distance=math.hypot(p[0] - odom.x, p[1] - odom.y), movers=tuple(movers),
+                             remaining=self.distance_to_goal(odom))
+
+    def _recover(self, act: RecoveryAction, scan: LaserScan, odom: Odometry, ranges: np.ndarray, movers,
+                 zero: Twist) -> StepResult | None:
+        """Carry out what recovery asks; None when the robot is free and the controller drives again."""
+        rec = self.recovery
+        assert rec is not None
+        if act.kind == "drive":
+            self._set_state("driving", f"recovering: {act.behaviour} ({rec.summary()})")
+            v, w = act.v, act.w
+            if self.cfg.safety_stop:  # recovery asks; the safety rules decide, as for any controller
+                v = self._safety_cap(scan, ranges, v)
+            v, w = self._shielded(v, w, odom, movers)
+            tw = Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source="follower")
+            return StepResult(tw, self._status(scan.stamp, odom))
+        if act.kind == "replan":
+            self._set_state("planning", f"blocked ({rec.summary()})")
+            return StepResult(zero, self._status(scan.stamp, odom), self._replan(scan, odom))
+        if act.kind == "failed":
+            self._finished["exhausted"] += 1
+            self._set_state("failed", f"stalled: recovery exhausted ({rec.summary()})")
+            return StepResult(zero, self._status(scan.stamp, odom))
+        # resume: the controller drives again, and the stall rules start over from here
+        self._reset_counters(scan.stamp)
+        self._set_state("driving", self._driving_detail())
+        return None
 
     def _front_min(self, scan: LaserScan, ranges: np.ndarray) -> float:
         """Nearest return within +-60 degrees of the heading: something beside the robot (a mover
@@ -226,7 +354,9 @@ class WaypointFollower:
         if d < self.best_dist - self.cfg.progress_eps or not math.isfinite(self.best_dist):
             self.best_dist, self.best_stamp = d, stamp
         stalled = stamp - self.best_stamp > self.cfg.no_progress_s
-        return stalled or self.risk_count > self.cfg.risk_threshold
+        held = self._held_since is not None and stamp - self._held_since >= self.cfg.held_s
+        crawl = self._crawl is not None and stamp - self._crawl[0] >= self.cfg.crawl_s
+        return stalled or held or crawl or self.risk_count > self.cfg.risk_threshold
 
     def _command(self, scan: LaserScan, odom: Odometry, ranges: np.ndarray) -> tuple[float, float]:
         p = self.points[self.index]

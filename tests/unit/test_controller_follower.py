@@ -1,4 +1,4 @@
-"""The waypoint follower: order, switching, goal, safety stop, blocked -> Replan, no_path."""
+"""The waypoint follower: order, switching, goal, safety stop, stalled -> Replan, no_path."""
 
 from __future__ import annotations
 
@@ -9,8 +9,11 @@ import numpy as np
 from common.messages import LaserScan, Odometry, Path
 from services.local_controller.follower import FollowerConfig, WaypointFollower
 from services.local_controller.pid import PIDController
+from services.local_controller.recovery import RecoveryConfig
 
 AMIN, AINC = -math.pi / 2 + math.pi / 720, math.pi / 360
+# the stall rules alone: recovery's first step is the replan (its sequence: test_controller_recovery)
+REPLAN_AT_ONCE = RecoveryConfig(order=("replan",))
 
 
 def scan(seq: int, stamp: float, ranges=None) -> LaserScan:
@@ -89,7 +92,7 @@ def test_safety_stop_zeroes_v_but_allows_turning():
 
 
 def test_blocked_by_risk_count_emits_replan_with_near_hits_and_waits():
-    cfg = FollowerConfig(risk_threshold=5, safety_stop=False)
+    cfg = FollowerConfig(risk_threshold=5, safety_stop=False, recovery=REPLAN_AT_ONCE)
     f = WaypointFollower(PIDController(), cfg)
     f.set_path(path([[3.0, 0.0]]))
     r = np.full(360, np.inf, np.float32)
@@ -110,7 +113,7 @@ def test_blocked_by_risk_count_emits_replan_with_near_hits_and_waits():
 
 
 def test_blocked_by_no_progress():
-    f = WaypointFollower(PIDController(), FollowerConfig(no_progress_s=2.0))
+    f = WaypointFollower(PIDController(), FollowerConfig(no_progress_s=2.0, recovery=REPLAN_AT_ONCE))
     f.set_path(path([[3.0, 0.0]]))
     odom = Kinematic().odom()  # the robot never moves (stuck)
     got = None
