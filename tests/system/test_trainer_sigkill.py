@@ -56,6 +56,7 @@ class Witness:
         self.puts = 0
         self.mismatched = 0   # a resend that differs from the first copy
         self.trainers: dict[str, float] = {}  # trainer session -> when its first ack came
+        self.durable: dict[tuple[str, int], int] = {}  # (actor, stream) -> highest seq acknowledged
         ack_key = keys.experience_ack("oddpg")
         self._subs = [
             Subscriber(session, keys.experience_all("oddpg"), None, self._on_raw, QoS.EXPERIENCE, raw=True),
@@ -76,10 +77,17 @@ class Witness:
     def _on_ack(self, msg: ExperienceAck, key: str) -> None:
         with self.lock:
             self.trainers.setdefault(msg.trainer, time.monotonic())
+            k = (msg.actor, msg.stream)
+            self.durable[k] = max(self.durable.get(k, -1), msg.durable)
 
     def unique(self) -> int:
         with self.lock:
             return len(self.batches)
+
+    def unacknowledged(self) -> int:
+        """Batches published that no trainer has acknowledged yet (what a kill now puts at risk)."""
+        with self.lock:
+            return sum(1 for (a, st, seq) in self.batches if seq > self.durable.get((a, st), -1))
 
     def close(self) -> None:
         for s in self._subs:
@@ -132,11 +140,13 @@ def test_trainer_sigkilled_twice_loses_nothing_and_takes_each_batch_once(tmp_pat
         t1.send_signal(signal.SIGKILL)
         t1.wait(10)
         figures["published_at_kill_1"] = witness.unique()
+        figures["unacknowledged_at_kill_1"] = witness.unacknowledged()
         t2, _ = start_trainer(["--checkpoint-every", "2"])
         time.sleep(random.uniform(1.0, 6.0))  # now the kill may land on or around a checkpoint
         t2.send_signal(signal.SIGKILL)
         t2.wait(10)
         figures["published_at_kill_2"] = witness.unique()
+        figures["unacknowledged_at_kill_2"] = witness.unacknowledged()
         assert actors.poll() is None, "the actors finished before the second kill: give them more steps"
         t3, _ = start_trainer(["--checkpoint-every", "2"])
         actors.wait(timeout=240)

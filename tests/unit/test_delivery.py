@@ -103,3 +103,22 @@ def test_journal_round_trip_torn_tail_and_bad_record(tmp_path):
     j.restart(3)
     j.close()
     assert scan(p).generation == 3 and scan(p).payloads == []
+
+
+def test_check_out_and_the_journal(tmp_path):
+    from services.trainer.journal import JOURNAL_FILE
+    from services.trainer.service import check_out
+
+    j = Journal(tmp_path / JOURNAL_FILE)
+    j.open()
+    assert check_out(tmp_path, resume=False) is False  # an empty journal: nothing to lose
+    j.append(codec.encode(b(0)))
+    j.close()
+    with pytest.raises(ValueError, match="holds a journal"):  # a run killed before its first checkpoint
+        check_out(tmp_path, resume=False)
+    assert check_out(tmp_path, resume=True) is False  # fresh, and the journal is replayed
+    (tmp_path / "weights.safetensors").write_bytes(b"x")  # the first checkpoint, cut short by a kill
+    assert check_out(tmp_path, resume=True) is False  # the journal (generation 0) still has it all
+    Journal(tmp_path / JOURNAL_FILE).restart(1)  # a journal after a checkpoint: that one must be whole
+    with pytest.raises(ValueError, match="holds no checkpoint"):
+        check_out(tmp_path, resume=True)
