@@ -19,7 +19,7 @@ Families and their parameters (ranges inclusive; see ``param_specs(family)``):
 
 - ``warehouse``: rack rows with aisles ``aisle`` 0.8-1.6 m wide, rows ``length`` 3-8 m long, ``rows``
   2-6 racks of ``depth`` 0.5-1.2 m, ``cross`` 0-2 cross aisles, end caps on a fraction ``endcaps``
-  of the rack ends, ``pallets`` 0-6 pallets in the open aisles;
+  of the rack ends, ``pallets`` 0-6 pallets on a dock (a wide side aisle that keeps a 1.1 m passage);
 - ``clutter``: a walled square room of ``size`` 6-10 m with ``n`` 5-20 boxes and cylinders of random
   size and yaw (or ``density`` per m^2, which sets ``n``);
 - ``corridor``: a ``size`` 8-12 m block of corridors ``width`` 0.8-1.5 m wide on a jittered lattice:
@@ -39,10 +39,12 @@ API (used by ``agv world gen``, the env, and the benchmark):
   such as racks, doors or corridor nodes);
 - ``parse_gen_name(name) -> GenSpec`` and ``gen_name(family, seed, **params)``: the canonical name;
   ``load_gen(name) -> World`` (cached);
-- ``valid_goals(world, n, rng, start=None, min_distance=1.0, margin=VALID_MARGIN)`` and
-  ``valid_starts(world, n, rng, margin=...)``: random cell centres reachable from the world's start
-  (works for any world, TOML ones too); ``reachable_points(world, margin)``: all of them;
-- ``world_to_toml(generated) -> str``;
+- ``valid_goals(world, n, rng, start=None, min_distance=1.0, margin=VALID_MARGIN)`` -> [n, 2] and
+  ``valid_starts(world, n, rng, margin=..., clearance=START_CLEARANCE)`` -> [n, 3]: random cell
+  centres reachable from the world's start (any world, TOML ones too; deterministic per rng state);
+  ``reachable_points(world, margin)``: all of them; ``reach(world, margin) -> Reach`` (the cost map
+  and the reachable mask; cached per world and margin). ``margin=0.15`` is the planner's inflation;
+- ``world_to_toml(generated) -> str``; ``param_specs(family) -> {name: Spec}`` (ranges, help);
 - benchmark seeds: ``BENCHMARK_SEED_MIN`` and up are reserved for ``agv bench nav``;
   ``is_benchmark_seed(seed)``, ``check_training_seed(seed)`` and ``check_training_world(name)``
   raise for them, so training never sees a benchmark world.
