@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from services.sim.core import LidarConfig, SimCore, lidar_noise
-from services.sim.env import AgvNavEnv
+from services.sim.env import AgvNavEnv, RewardConfig
 from services.sim.lidar2d import Lidar2D
 from services.sim.world import (
     BoxShape,
@@ -387,25 +387,35 @@ class EagerCore(SimCore):
         self._sync_all()
 
 
-def _episodes(steps: int) -> list[tuple]:
-    env = AgvNavEnv("arena_dynamic", max_steps=60, lidar="pybullet")
+# a wall ahead of the start and two movers across it: random drives hit all three
+SWEPT = {"bounds": [-2.0, -2.0, 2.0, 2.0], "start": [0.0, 0.0, 0.0],
+         "box": [{"center": [1.3, 0.0], "size": [0.3, 1.6], "yaw": 0.4}],
+         "mover": [{"shape": "cylinder", "radius": 0.3, "waypoints": [[0.5, -1.5], [0.5, 1.5]], "speed": 0.25},
+                   {"shape": "box", "size": [0.5, 0.4], "yaw": 0.3, "waypoints": [[-1.5, 0.3], [1.5, 0.3]], "speed": 0.6}]}
+
+
+def _episodes(caster: str, steps: int) -> list[tuple]:
+    # close calls do not end an episode here: only contacts (or the time limit) do
+    env = AgvNavEnv(parse_world(SWEPT, "<swept>"), max_steps=80, lidar=caster,
+                    reward=RewardConfig(collision_count=10**9))
     rng = np.random.default_rng(5)
     out = [tuple(env.reset(seed=5)[0])]
     for _ in range(steps):
         obs, r, term, trunc, info = env.step(rng.uniform(env.action_space.low, env.action_space.high))
-        out.append((tuple(obs), r, term, trunc, info.get("outcome")))
+        out.append((tuple(obs), r, term, trunc, info.get("collided_with")))
         if term or trunc:
             out.append(tuple(env.reset()[0]))
     env.close()
     return out
 
 
-def test_bodies_synced_only_where_read_change_no_transition(monkeypatch):
-    """With the pybullet caster, a seeded run gives the same transitions whether pybullet's bodies
-    follow every pose at once or only before a contact test or a ray test reads them."""
-    lazy = _episodes(300)
+@pytest.mark.parametrize("caster", ["pybullet", "fast"])
+def test_bodies_synced_only_where_read_change_no_transition(monkeypatch, caster):
+    """A seeded run gives the same transitions whether pybullet's bodies follow every pose at once
+    or only before a contact test or a ray test reads them (with the fast caster, only contacts do)."""
+    lazy = _episodes(caster, 250)
     monkeypatch.setattr("services.sim.env.SimCore", EagerCore)
-    eager = _episodes(300)
+    eager = _episodes(caster, 250)
     assert lazy == eager
-    outcomes = {t[4] for t in lazy if len(t) == 5}
-    assert {"collision", "timeout"} <= outcomes  # contacts (movers, walls) and long episodes were in it
+    hit = {t[4] for t in lazy if len(t) == 5}
+    assert {"static", "mover[0]", "mover[1]"} <= hit  # contacts with walls and both movers were in it
