@@ -89,12 +89,12 @@ def test_demo_draws_its_goals_in_a_generated_world():
     generated world changes, so they are run here (the processes are agv sim etc., tested above)."""
     from services.stack.cli import _check_world, _default_goals
 
-    name = "gen:office:seed=4"
-    _check_world(name)
-    goals = _default_goals(name)
-    w = load_world(name)
-    assert len(goals) == 4 and goals == _default_goals(name)
-    reach = procgen.reach(w, 0.15)
-    for gx, gy in goals:
-        r, c = reach.grid.world_to_cell(gx, gy)
-        assert reach.mask[int(r), int(c)] and np.hypot(gx - w.start[0], gy - w.start[1]) >= 2.0
+    for name in ("gen:office:seed=4", "gen:warehouse:seed=2:movers=2", "gen:clutter:seed=5"):
+        _check_world(name)
+        goals = _default_goals(name)
+        w = load_world(name)
+        assert len(goals) == 4 and goals == _default_goals(name)
+        reach = procgen.reach(w, 0.15)  # the planner's inflation: the demo's planner can reach them
+        for gx, gy in goals:
+            r, c = reach.grid.world_to_cell(gx, gy)
+            assert reach.mask[int(r), int(c)] and np.hypot(gx - w.start[0], gy - w.start[1]) >= 2.0, (name, gx, gy)
