@@ -381,6 +381,10 @@ class ActorNode:
         """At exit: wait (up to drain_timeout) until every published batch is acknowledged."""
         end = time.monotonic() + self.cfg.drain_timeout
         self._pump()
+        if len(self.outbox) and self.outbox.sessions == 0 and not self.exp.wait_matched(0.05):
+            self.log.warning("%s: %d batches never acknowledged: no trainer has been seen; not waiting",
+                             self.cfg.name, len(self.outbox))
+            return
         while len(self.outbox) and time.monotonic() < end:
             time.sleep(0.05)
             self._pump()
