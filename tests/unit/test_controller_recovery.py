@@ -313,19 +313,25 @@ def test_rotate_turns_toward_the_free_side_and_ends_pointed_at_a_clear_heading()
 
 
 def test_only_progress_toward_the_goal_starts_the_order_afresh():
-    rec = Recovery(RecoveryConfig(order=("replan",), rounds=2))
-    assert rec.stall(_inp(0.0, remaining=5.0)).kind == "replan"
+    cfg = RecoveryConfig(order=("replan",), rounds=2)
+    rec = Recovery(cfg)
+    assert rec.stall(_inp(0.0, remaining=5.0)).kind == "replan"  # round 1
     rec.cancel()      # the new plan is taken: progress counts along it ...
     rec.moved(6.0)    # ... from its own length (a detour is longer)
     rec.moved(5.5)    # 0.5 m on: not unstuck (nor is moving sideways, which leaves this as it is)
-    assert rec.stall(_inp(1.0, remaining=5.5)).kind == "replan"  # the last round's
+    assert rec.stall(_inp(1.0, remaining=5.5)).kind == "replan"  # round 2
     rec.cancel()
     rec.moved(5.5)
-    rec.moved(4.4)    # 1.1 m nearer the goal along the plan: unstuck, the order starts afresh
-    assert rec.stall(_inp(2.0, remaining=4.4)).kind == "replan"
-    assert rec.stall(_inp(3.0, remaining=4.4)).kind == "replan"
-    assert rec.stall(_inp(4.0, remaining=4.4)).kind == "failed"
-    assert rec.counts["replan"] == 4
+    rec.moved(5.2)
+    assert rec.stall(_inp(2.0, remaining=5.2)).kind == "failed"  # two replans that did not help
+    # the same, but 1.1 m nearer the goal along the plan after the first replan: unstuck, afresh
+    rec = Recovery(cfg)
+    assert rec.stall(_inp(0.0, remaining=5.0)).kind == "replan"
+    rec.cancel()
+    rec.moved(5.5)
+    rec.moved(4.4)
+    assert [rec.stall(_inp(t, remaining=4.4)).kind for t in (1.0, 2.0, 3.0)] == ["replan", "replan", "failed"]
+    assert rec.counts["replan"] == 3
 
 
 def test_config_rejects_unknown_or_repeated_behaviours():
