@@ -153,6 +153,9 @@ def test_replay_bad_file_exits_2(tmp_path):
     res = subprocess.run([*AGV, "export", str(junk), "--foxglove", str(tmp_path / "o.mcap")],
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    res = subprocess.run([*AGV, "record", "--recover", str(junk), str(tmp_path / "o.mcap")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "not a readable MCAP" in res.stderr
 
 
 # ---------------------------------------------------------------------------- SIGKILL, torn and corrupted files
