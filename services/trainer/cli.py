@@ -209,7 +209,9 @@ def register(app: typer.Typer) -> None:
     def ship_(
         run: Annotated[Path, typer.Argument(help="run folder of `agv train local`")],
         name: Annotated[str, typer.Option(help="controller name (oddpg, ddpg, dqn)")] = "oddpg",
-        command: Annotated[str, typer.Option(help="the training command, for the model card")] = "",
+        command: Annotated[str, typer.Option(
+            help="the training command, for the model card (default: written from the run's config, "
+                 "every flag that differs from the defaults)")] = "",
         extra_eval: Annotated[list[Path] | None, typer.Option(help="`agv train eval --out` files to add")] = None,
     ) -> None:
         """Copy a run's best weights into the package (services/local_controller/weights) with a model card."""

@@ -11,10 +11,13 @@ Who acted: ODDPG's executed actions come from the actor or from the PID (the dec
 Q-filter). Each training episode records ``pid_share`` (its executed actions the PID chose), and the
 progress display separates, over the last :data:`WINDOW` training episodes:
 
-- ``success``: the episodes that reached the target (with exploration noise and the PID floor);
-- ``actor-led success``: the episodes that reached it with the actor choosing more than half of the
-  executed actions (pid_share < 0.5), over the same episodes: the policy's own success;
-- ``PID share``: the executed actions the PID chose, over all steps of those episodes.
+- ``reached`` (``success``): the episodes that reached the target (with exploration noise and the PID floor);
+- ``actor's own`` (``actor_led_success``): the episodes that reached it with the actor choosing more than
+  half of the executed actions (pid_share < 0.5), over the same episodes: the policy's own success;
+- ``PID acted`` (``pid_share``): the executed actions the PID chose, over all steps of those episodes.
+
+The periodic and final evaluations (no exploration, fixed targets) are labelled with the controller
+they ran and their number of targets, so they are not read as the training rates.
 
 Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome, pid_share; per
 interval: losses, PID share, steps/s, the window's rates; per evaluation: rates), ``weights.safetensors``
@@ -155,7 +158,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
     loss_sums: dict[str, float] = {}
     n_loss = 0
     next_log, next_eval = cfg.log_every, cfg.eval_every
-    screen = _Screen(cfg.steps, cfg.algo, progress)
+    screen = _Screen(cfg.steps, cfg.algo, progress, cfg.eval_every)
 
     def evaluate(step: int) -> None:
         nonlocal best
@@ -248,15 +251,19 @@ def final_rows(final: dict[str, Any]) -> tuple[list[dict[str, Any]], str]:
     rows = [final] + ([final["actor_alone"]] if final.get("actor_alone") else [])
     first = final.get("eval_seed")
     seeds = f"env seeds {first}-{first + final['episodes'] - 1}" if first is not None else "fixed env seeds"
-    legend = "\n".join([f"  {r['controller']}: {RUNS_SHORT.get(r['controller'], r['controller'])}" for r in rows]
-                       + [f"  targets: {seeds}, the same for every row; the progress display's 'training "
-                          f"episodes' explore (noise, PID floor) and its periodic evaluations use other targets"])
-    return rows, legend
+    lines = [f"  {r['controller']}: {RUNS_SHORT.get(r['controller'], r['controller'])}" for r in rows]
+    lines.append(f"  targets: {seeds}, the same for every row, no exploration. The progress display's 'train' "
+                 f"rates are training episodes (exploration noise, the PID floor); its 'eval' used other targets and "
+                 f"that step's weights")
+    if final.get("algo") == "oddpg":
+        lines.append("  actor's own: training episodes that reached the target with the actor choosing more than half "
+                     "of the executed actions; PID acted: the executed actions the PID chose")
+    return rows, "\n".join(lines)
 
 
 def describe_eval(s: dict[str, Any]) -> str:
     share = s.get("pid_share")
-    return f"{s['success_rate']:.0%}" + ("" if share is None else f" (PID chose {share:.0%} of its commands)")
+    return f"{s['success_rate']:.0%}" + ("" if share is None else f", PID chose {share:.0%}")
 
 
 class _Screen:
@@ -264,7 +271,7 @@ class _Screen:
     training rates over the last WINDOW episodes, a line for the latest periodic evaluation, and a bar per
     evaluation while it runs (the final ones stay on screen)."""
 
-    def __init__(self, total: int, algo: str, enabled: bool) -> None:
+    def __init__(self, total: int, algo: str, enabled: bool, eval_every: int = 0) -> None:
         self.live = None
         self.algo = algo
         if not enabled:
@@ -277,8 +284,8 @@ class _Screen:
                                  MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn())
         self.train_task = self.progress.add_task(f"train {algo}", total=total, info="")
         self.lines = _Lines()
-        self.lines.set("train", "training episodes: none finished yet")
-        self.lines.set("eval", "periodic evaluation: none yet")
+        self.lines.set("train", "train: no episode finished yet")
+        self.lines.set("eval", f"eval: none yet (every {eval_every} steps)")
         self.live = Live(Group(self.progress, self.lines), console=Console(stderr=True), refresh_per_second=2)
         self.live.start()
 
@@ -287,16 +294,15 @@ class _Screen:
             return
         self.progress.update(self.train_task, completed=steps, info=f"ep {episodes}")
         if w["episodes"]:
-            text = f"training episodes (exploring; last {w['episodes']}): reached {w['success']:.0%}"
+            text = f"train, last {w['episodes']} ep (exploring): reached {w['success']:.0%}"
             if self.algo == "oddpg":
-                text += (f" | actor-led (PID < half the steps) and reached {w['actor_led_success']:.0%}"
-                         f" | PID chose {w['pid_share']:.0%} of the actions")
+                text += f" | actor's own {w['actor_led_success']:.0%} | PID acted {w['pid_share']:.0%}"
             self.lines.set("train", text)
 
     def evaluated(self, step: int, s: dict[str, Any]) -> None:
         if self.live:
-            self.lines.set("eval", f"periodic evaluation (no exploration, {s['controller']} as run, "
-                                   f"{s['episodes']} targets) at step {step}: reached {describe_eval(s)}")
+            self.lines.set("eval", f"eval @{step} ({s['controller']} as run, {s['episodes']} targets): "
+                                   f"reached {describe_eval(s)}")
 
     def task(self, label: str, total: int, transient: bool = False) -> Callable[[dict[str, Any]], None] | None:
         """A bar for an evaluation of ``total`` episodes; returns its per-episode callback (None: no display)."""

@@ -171,7 +171,7 @@ def _evals(ax, runs: list[dict[str, Any]]) -> None:
             ax.plot([x for x, _ in s], [y for _, y in s], lw=0.6, alpha=0.5, color="0.4", marker=".")
     if any(series):
         # open circles, larger than the final star, so a periodic point under the star still shows
-        pooled(ax, series, "periodic (mean)" if len(runs) > 1 else "periodic", color="tab:blue", marker="o", ms=9,
+        pooled(ax, series, "periodic, mean" if len(runs) > 1 else "periodic", color="tab:blue", marker="o", ms=9,
                mfc="none")
     finals = [(d["final"].get("train_steps"), d["final"]["success_rate"]) for d in runs
               if d["final"] and d["final"].get("train_steps") is not None]
