@@ -405,11 +405,6 @@ def _um(v: float) -> float:
     return round(float(v), 6) + 0.0
 
 
-def _box_shape(t: Mapping[str, Any]) -> BoxShape:
-    (cx, cy), (sx, sy) = t["center"], t["size"]
-    return BoxShape(cx, cy, sx / 2, sy / 2, t.get("yaw", 0.0))
-
-
 def _aabb_half(sx: float, sy: float, yaw: float) -> tuple[float, float]:
     c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
     return (sx * c + sy * s) / 2, (sx * s + sy * c) / 2
@@ -831,13 +826,6 @@ def valid_starts(world: World, n: int, rng: np.random.Generator, *, margin: floa
 
 
 # ---------------------------------------------------------------------------- movers
-
-
-def _segment_distance(px: float, py: float, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from point p to each segment a[i] -> b[i]."""
-    ab = b - a
-    t = np.clip(((px - a[:, 0]) * ab[:, 0] + (py - a[:, 1]) * ab[:, 1]) / np.maximum((ab ** 2).sum(1), 1e-12), 0, 1)
-    return np.hypot(a[:, 0] + t * ab[:, 0] - px, a[:, 1] + t * ab[:, 1] - py)
 
 
 def _ray_reach(clear: np.ndarray, grid: GridMap, p: np.ndarray, dirs: np.ndarray, need: float,
