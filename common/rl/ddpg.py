@@ -38,6 +38,7 @@ class DDPGConfig:
     critic_lr: float = 1e-3      # Table 1
     tau: float = 0.001           # Table 1
     buffer_size: int = 20000     # Table 1
+    # not in Table 1 (generic defaults; `agv train local` sets its own: services/trainer/recipe.py)
     batch_size: int = 256
     hidden: tuple[int, ...] = (256, 256)
     noise_std: float = 0.2       # exploration noise, in normalised action units ([-1, 1])
