@@ -493,12 +493,20 @@ class SimCore:
     # ------------------------------------------------------------------ sensing
     def scan(self, robot: str = "r0") -> np.ndarray:
         """One lidar scan: float32 ranges from the robot centre, inf where no return (or dropped)."""
+        return self.sense(robot, self.exact_ranges(robot))
+
+    def exact_ranges(self, robot: str = "r0") -> np.ndarray:
+        """The caster's ranges, before the sensor model (float64, inf where no return)."""
         st = self.robots[robot]
         if self.lidar2d is not None:
             others = [(o.x, o.y) for o in self.robots.values() if o is not st]
-            ranges = self.lidar2d.cast(st.x, st.y, st.theta, self.mover_xy, others)
-        else:
-            ranges = self._raytest(st)
+            return self.lidar2d.cast(st.x, st.y, st.theta, self.mover_xy, others)
+        return self._raytest(st)
+
+    def sense(self, robot: str, ranges: np.ndarray) -> np.ndarray:
+        """The sensor model on exact ranges (this robot's range bias, noise and dropouts): what scan()
+        returns. A batched cast (services/sim/vector_env.py) hands its ranges in here."""
+        st = self.robots[robot]
         if st.range_bias:
             ranges = ranges + st.range_bias
         return lidar_noise(ranges, st.rng, self.lidar_cfg, self.robot_cfg.radius)

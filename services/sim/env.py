@@ -23,7 +23,7 @@ import numpy as np
 
 from common.grid import CostMap, GridMap
 from common.observation import ObservationBuilder, ObservationConfig
-from services.sim.core import LidarConfig, OdomNoiseConfig, RobotConfig, SimCore
+from services.sim.core import LidarConfig, OdomNoiseConfig, RobotConfig, RobotState, SimCore
 from services.sim.world import World
 
 
@@ -255,11 +255,17 @@ class AgvNavEnv(gym.Env):
         self.distance = self.core.distance_to_goal()
 
     def step(self, action):
+        return self._sense(self._act(action), self.core.scan())
+
+    def _act(self, action) -> RobotState:
+        """The first half of a step: the robot drives for one control period."""
         if self.outcome is not None:
             raise RuntimeError("step() after the episode ended: call reset()")
         a = np.asarray(action, np.float64).reshape(-1)
-        st = self.core.step(float(a[0]), float(a[1]))
-        scan = self.core.scan()
+        return self.core.step(float(a[0]), float(a[1]))
+
+    def _sense(self, st: RobotState, scan: np.ndarray):
+        """The second half: the scan taken after the drive, the reward, the observation."""
         self.last_scan = scan
         self.min_range = float(scan.min())
         self.obs_builder.push_scan(scan)

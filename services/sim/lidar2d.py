@@ -86,7 +86,6 @@ class Lidar2D:
         self.r0, self.range_max = float(r0), float(range_max)
         if not 0.0 < self.r0 < self.range_max:
             raise ValueError(f"need 0 < r0 < range_max, got {r0}, {range_max}")
-        self._inv_r0 = 1.0 / self.r0
         # [2, beams]: the beam directions in the robot frame, rotated per cast
         self._dirs = np.stack([np.cos(self.angles), np.sin(self.angles)])
         # a fan within the open front half-plane (LidarConfig's 180 degrees: +-89.75) lets a cast
@@ -152,62 +151,114 @@ class Lidar2D:
         """Ranges (float64, from the robot centre) of one scan from pose (x, y, theta); inf where a
         beam has no return within [r0, range_max]. No noise: see ``core.lidar_noise``."""
         self._place(movers_xy, others_xy)
-        ct, st = math.cos(theta), math.sin(theta)
-        d = np.array([[ct, -st], [st, ct]]) @ self._dirs  # [2, beams]: world-frame directions
-        t = self._edges_hit(x, y, ct, st, d)
-        if self._cR2.size:
-            np.minimum(t, self._circles_hit(x, y, d), out=t)
-        t[t > self.range_max] = _NO_HIT
-        return t
+        return _finish([self._products(x, y, theta)], self.r0, self.range_max)[0]
 
-    def _edges_hit(self, x: float, y: float, ct: float, st: float, d: np.ndarray) -> np.ndarray:
-        """Nearest box entry per beam (inf if none): ray-segment tests against the box edges that face
-        the robot, all beams x all such edges at once.
+    def _products(self, x: float, y: float, theta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """This robot's share of a cast, its matrix products: [3, m, beams] rows 1/t, cross(a - c, d)
+        and cross(d, b - c) for the m box edges worth testing, and for the circles d . q [circles,
+        beams], |q|^2 - R^2 and the threshold below which a start may lie inside.
 
         A beam from outside a convex box enters it through an edge whose outward normal faces the
-        robot centre, so only those (one or two per box) are tested; a box around the robot centre
+        robot centre c, so only those (one or two per box) are tested; a box around the robot centre
         has none (pybullet does not see a shape from inside either). A beam d hits such an edge iff
         it points into the wedge between the edge's ends a, b (cross(a - c, d) >= 0 and
-        cross(d, b - c) >= 0), at t = gap / (d . -n), gap being the robot centre's distance from the
-        edge's line; the nearest has the largest 1/t = d . (-n / gap)."""
+        cross(d, b - c) >= 0), at t = gap / (d . -n), gap being c's distance from the edge's line;
+        the nearest has the largest 1/t = d . (-n / gap)."""
+        ct, st = math.cos(theta), math.sin(theta)
+        d = np.array([[ct, -st], [st, ct]]) @ self._dirs  # [2, beams]: world-frame directions
+        c = np.array([x, y])
         q = self._q
-        gap = q[0] @ np.array([x, y]) - self._off
-        keep = gap > 0.0
-        if self._front_only:
-            # an edge with both ends behind the robot (a . h and b . h below c . h) is out of every
-            # beam's way: with rh = rot(h), a . h = rot(a) . rh and b . h = -(-rot(b)) . rh
-            f = q[1:] @ np.array([-st, ct])
-            ch = x * ct + y * st
-            keep &= (f[0] > ch) | (f[1] < -ch)
-        idx = np.flatnonzero(keep)
-        if not idx.size:
-            return np.full(d.shape[1], _NO_HIT)
-        m = idx.size
-        w = q[:, idx] - np.array([[[0.0, 0.0]], [[-y, x]], [[y, -x]]])  # [3, m, 2]: -n, rot(a - c), -rot(b - c)
-        w[0] /= -gap[idx, None]
-        u = w.reshape(3 * m, 2) @ d  # [3 m, beams]: 1/t, cross(a - c, d), cross(d, b - c)
-        inv_t = u[:m]
-        # within the wedge, and entered at or after r0 (1/t <= 1/r0: else the start is inside the box)
-        ok = (np.minimum(u[m:2 * m], u[2 * m:]) >= 0.0) & (inv_t <= self._inv_r0)
-        best = np.where(ok, inv_t, 0.0).max(axis=0)
-        with np.errstate(divide="ignore"):
-            return 1.0 / best  # 1/0 = inf: no edge
+        if self._off.size:
+            gap = q[0] @ c - self._off
+            keep = gap > 0.0
+            if self._front_only:
+                # an edge with both ends behind the robot (a . h and b . h below c . h) is out of
+                # every beam's way: with rh = rot(h), a . h = rot(a) . rh and b . h = -(-rot(b)) . rh
+                f = q[1:] @ np.array([-st, ct])
+                ch = x * ct + y * st
+                keep &= (f[0] > ch) | (f[1] < -ch)
+            idx = np.flatnonzero(keep)
+            w = q[:, idx] - np.array([[[0.0, 0.0]], [[-y, x]], [[y, -x]]])  # -n, rot(a - c), -rot(b - c)
+            w[0] /= -gap[idx, None]
+            u = (w.reshape(3 * idx.size, 2) @ d).reshape(3, idx.size, d.shape[1])
+        else:
+            u = np.zeros((3, 0, d.shape[1]))
+        qc = self._cxy - c  # circle centres from the robot centre
+        return u, qc @ d, (qc * qc).sum(axis=1) - self._cR2, self._inside_cq
 
-    def _circles_hit(self, x: float, y: float, d: np.ndarray) -> np.ndarray:
-        """Nearest circle entry per beam (inf if none): the smaller root of |c + t d - C|^2 = R^2."""
-        q = self._cxy - np.array([x, y])  # circle centres from the robot centre [circles, 2]
-        b = q @ d  # [circles, beams]: d . q, the closest approach along the beam
-        cq = (q * q).sum(axis=1) - self._cR2
+
+class LidarBatch:
+    """One cast for several robots, each in its own world (a :class:`Lidar2D` each, sharing the beam
+    geometry). Each robot's matrix products are its own (the same operands as a cast of its own, so
+    the same bits); all that follows (the tests, the nearest hit per beam) runs once for all of
+    them, on their products padded to one array."""
+
+    def __init__(self, casters: Sequence[Lidar2D]) -> None:
+        if not casters:
+            raise ValueError("need at least one caster")
+        first = casters[0]
+        for c in casters[1:]:
+            if not (np.array_equal(c.angles, first.angles) and c.r0 == first.r0 and c.range_max == first.range_max):
+                raise ValueError("every robot's lidar must have the same beams, r0 and range_max")
+        self.casters = list(casters)
+        self.r0, self.range_max = first.r0, first.range_max
+
+    def cast(self, poses: np.ndarray, movers_xy: Sequence[Sequence[tuple[float, float]]],
+             others_xy: Sequence[Sequence[tuple[float, float]]] | None = None,
+             robots: Sequence[int] | None = None) -> np.ndarray:
+        """[robots, beams] ranges from poses [robots, 3] (x, y, theta), each robot with its world's
+        movers (and other robots) where they are now; ``robots`` picks which casters (default all)."""
+        which = range(len(self.casters)) if robots is None else robots
+        parts = []
+        for k, (i, (x, y, th)) in enumerate(zip(which, np.asarray(poses, np.float64).tolist(), strict=True)):
+            c = self.casters[i]
+            c._place(movers_xy[k], others_xy[k] if others_xy is not None else ())
+            parts.append(c._products(x, y, th))
+        if not parts:
+            return np.zeros((0, self.casters[0].angles.size))
+        return _finish(parts, self.r0, self.range_max)
+
+
+def _finish(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], r0: float, rmax: float) -> np.ndarray:
+    """[robots, beams] ranges from each robot's products (Lidar2D._products), padded to one array:
+    an edge row of 0 (1/t = 0) and a circle with d . q = 0, |q|^2 - R^2 = 1 (no real root) hit
+    nothing. Elementwise, so a robot's ranges do not depend on who else is in the batch."""
+    n, beams = len(parts), parts[0][0].shape[2]
+    m, k = max(p[0].shape[1] for p in parts), max(p[1].shape[0] for p in parts)
+    if n == 1:
+        u, b, cq, inside_cq = (a[None] for a in parts[0])
+    else:
+        u = np.zeros((n, 3, m, beams))
+        b = np.zeros((n, k, beams))
+        cq = np.ones((n, k))
+        inside_cq = np.full((n, k), -np.inf)
+        for i, (ui, bi, cqi, ini) in enumerate(parts):
+            u[i, :, :ui.shape[1]] = ui
+            b[i, :bi.shape[0]] = bi
+            cq[i, :cqi.size] = cqi
+            inside_cq[i, :ini.size] = ini
+    t = np.full((n, beams), _NO_HIT)
+    if m:
+        inv_t = u[:, 0]
+        # within the wedge, and entered at or after r0 (1/t <= 1/r0: else the start is inside the box)
+        ok = (np.minimum(u[:, 1], u[:, 2]) >= 0.0) & (inv_t <= 1.0 / r0)
+        best = np.where(ok, inv_t, 0.0).max(axis=1)
+        with np.errstate(divide="ignore"):
+            t = 1.0 / best  # 1/0 = inf: no edge
+    if k:
+        # circles: the smaller root of |c + t d - C|^2 = R^2, t = b - sqrt(b^2 - cq) with b = d . q
         with np.errstate(invalid="ignore"):
-            root = np.sqrt(b * b - cq[:, None])  # NaN where the beam's line misses the circle
+            root = np.sqrt(b * b - cq[..., None])  # NaN where the beam's line misses the circle
         enter = b - root
         # NaN compares False: a miss. An entry before r0 is a circle behind the start or around it
-        ok = enter >= self.r0
+        ok = enter >= r0
         hit = np.where(ok, enter, _NO_HIT)
-        if (cq < self._inside_cq).any():
-            # some circle may hold a beam's start. From inside, pybullet's cast reports a hit at its
-            # start (r0) for a beam heading towards the centre and nothing for one heading out; so
-            # does this: the start is inside when enter < r0 < leave, and heads inward when r0 < b
-            inside = ~ok & (b + root > self.r0) & (b > self.r0)
-            hit[inside] = self.r0
-        return hit.min(axis=0)
+        if (cq < inside_cq).any():
+            # some circle may hold a beam's start. From inside, pybullet's cast reports a hit at
+            # its start (r0) for a beam heading towards the centre and nothing for one heading out;
+            # so does this: the start is inside when enter < r0 < leave, and heads inward when r0 < b
+            inside = ~ok & (b + root > r0) & (b > r0)
+            hit[inside] = r0
+        np.minimum(t, hit.min(axis=1), out=t)
+    t[t > rmax] = _NO_HIT
+    return t
