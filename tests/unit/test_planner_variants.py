@@ -255,3 +255,17 @@ def test_eval_summaries_give_the_share_of_plans_per_stage():
            EpisodeResult("no_path", 0.0, 0.0, 3.0, 0, 0.3, plan_stages=("no_path",))]
     assert summarize(eps)["stage_shares"] == {"fallback": 0.25, "no_path": 0.25, "policy": 0.25, "skip": 0.25}
     assert summarize([EpisodeResult("reached", 1.0, 1.0, 1.0, 0, 0.3)])["stage_shares"] == {}
+
+
+def test_shipped_sac_paper_weights_see_the_paper_state_only():
+    from common.rl.io import read_metadata
+    from services.global_planner.policies import default_weights
+
+    meta = read_metadata(default_weights("sac-paper"))
+    assert meta["algo"] == "sac" and meta["planner"] == "sac-paper" and meta["env"]["state"] == "paper"
+    planner = make_planner("sac-paper")
+    cfg = planner.policy.env_cfg
+    assert planner.name == "sac-paper" and cfg.state == "paper" and meta["obs_dim"] == cfg.obs_dim == 7 + 15 * 15
+    assert planner.cfg == PlannerConfig()  # the run-time post-processing of sac
+    with pytest.raises(ValueError, match="sac-paper"):  # the field-state planners refuse them
+        make_planner("sac", str(default_weights("sac-paper")))
