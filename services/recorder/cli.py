@@ -155,7 +155,14 @@ def _replay_progress(node, total: int, span: float, rate: float, loop: bool):
     import threading
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     def sent() -> int:
         return sum(int(c["published"]) for c in node.node.stats.snapshot().values())

@@ -28,7 +28,6 @@ from services.sim.world import (
     Shape,
     World,
     WorldError,
-    clearance,
     list_worlds,
     load_world,
     parse_world,
