@@ -8,7 +8,9 @@
    (``Lidar2D.cast``, the bare limit for a 2-D world). Target: each env >= 0.9 x the bare caster it
    uses. Rates come from the total time (mean) and from the median time per step or cast (robust
    to a busy machine); each is given with its ratios.
-2. Lockstep steps/s over zenoh (an ``agv sim --clock lockstep`` process + the scripted controller
+2. ``AgvNavVectorEnv(n)`` robot-steps/s (one batched cast) next to gymnasium's ``SyncVectorEnv``
+   over n ``AgvNavEnv`` (``--vector 1,4,16``).
+3. Lockstep steps/s over zenoh (an ``agv sim --clock lockstep`` process + the scripted controller
    process, ``services.sim.scripted``), next to the same steps in-process (``SimRunner.lockstep``
    with the same seed and commands). Target: >= 50%.
 
@@ -87,26 +89,34 @@ def bench_env(world: str, steps: int, seed: int = 0, rounds: int = 6) -> dict:
     st = core.robots["r0"]
     bare: dict[str, list[float]] = {c: [] for c in CASTERS}
     bare_cpu = {c: 0.0 for c in CASTERS}
+    rays = []  # per pose: the rays and the movers, built once (untimed)
     for x, y, th, t in poses["pybullet"]:
-        core.t = t
-        core._place_movers()
-        st.x, st.y, st.theta = x, y, th
-        core._place_robot(st)
-        core._sync_all()  # pybullet's bodies are moved only where something reads them
         a = th + angles
         c, s = np.cos(a), np.sin(a)
         frm = np.stack([x + r0 * c, y + r0 * s, np.full_like(c, PLANE_Z)], 1)
         to = np.stack([x + lc.range_max * c, y + lc.range_max * s, np.full_like(c, PLANE_Z)], 1)
-        movers = list(core.mover_xy)
-        c0, t0 = time.process_time(), time.perf_counter()
-        p.rayTestBatch(frm, to, physicsClientId=core.cid)
-        t1, c1 = time.perf_counter(), time.process_time()
-        fast.cast(x, y, th, movers)
-        t2, c2 = time.perf_counter(), time.process_time()
-        bare["pybullet"].append(t1 - t0)
-        bare["fast"].append(t2 - t1)
-        bare_cpu["pybullet"] += c1 - c0
-        bare_cpu["fast"] += c2 - c1
+        core.t = t
+        core._place_movers()
+        rays.append((x, y, th, t, frm, to, list(core.mover_xy)))
+    # in blocks, not alternating per pose: a rayTestBatch call leaves the caches to the next call
+    # (a numpy cast right after one runs ~1.5x slower), and the env steps ran in blocks too
+    block = max(len(rays) // (2 * rounds), 1)
+    for k in range(0, len(rays), block):
+        for c in (CASTERS if (k // block) % 2 == 0 else CASTERS[::-1]):
+            for x, y, th, t, frm, to, movers in rays[k:k + block]:
+                if c == "pybullet":
+                    core.t = t
+                    core._place_movers()
+                    st.x, st.y, st.theta = x, y, th
+                    core._place_robot(st)
+                    core._sync_all()  # pybullet's bodies are moved only where something reads them
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    p.rayTestBatch(frm, to, physicsClientId=core.cid)
+                else:
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    fast.cast(x, y, th, movers)
+                bare[c].append(time.perf_counter() - t0)
+                bare_cpu[c] += time.process_time() - c0
     for env in envs.values():
         env.close()
     n = len(poses["pybullet"])
@@ -127,6 +137,43 @@ def bench_env(world: str, steps: int, seed: int = 0, rounds: int = 6) -> dict:
         "env": round(out["fast"]["env_steps_per_s"] / out["pybullet"]["env_steps_per_s"], 2),
         "bare": round(out["fast"]["bare_scans_per_s"] / out["pybullet"]["bare_scans_per_s"], 2),
         "env_fast_vs_bare_raytest": round(out["fast"]["env_steps_per_s"] / out["pybullet"]["bare_scans_per_s"], 2)}
+    return out
+
+
+def bench_vector(world: str, sizes: list[int], robot_steps: int = 1600, seed: int = 0) -> list[dict]:
+    """AgvNavVectorEnv (one batched cast) against gymnasium's SyncVectorEnv over as many AgvNavEnv,
+    the same seeds and actions, interleaved per step; robot-steps/s from the total and CPU time."""
+    import gymnasium as gym
+
+    from services.sim.env import AgvNavEnv
+    from services.sim.vector_env import AgvNavVectorEnv
+
+    out = []
+    for n in sizes:
+        vec = AgvNavVectorEnv(n, world)
+        ref = gym.vector.SyncVectorEnv([lambda: AgvNavEnv(world) for _ in range(n)])
+        vec.reset(seed=seed)
+        ref.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        wall = {"vector": 0.0, "sync": 0.0}
+        cpu = dict(wall)
+        steps = max(robot_steps // n, 20)
+        for _ in range(steps):
+            a = rng.uniform(vec.single_action_space.low, vec.single_action_space.high, (n, 2)).astype(np.float32)
+            for name, env in (("vector", vec), ("sync", ref)):
+                c0, t0 = time.process_time(), time.perf_counter()
+                env.step(a)
+                wall[name] += time.perf_counter() - t0
+                cpu[name] += time.process_time() - c0
+        vec.close()
+        ref.close()
+        out.append({"n": n, "steps": steps,
+                    "vector_robot_steps_per_s": round(n * steps / wall["vector"], 1),
+                    "sync_robot_steps_per_s": round(n * steps / wall["sync"], 1),
+                    "ratio": round(wall["sync"] / wall["vector"], 3),
+                    "cpu_time": {"vector_robot_steps_per_s": round(n * steps / cpu["vector"], 1),
+                                 "sync_robot_steps_per_s": round(n * steps / cpu["sync"], 1),
+                                 "ratio": round(cpu["sync"] / cpu["vector"], 3)}})
     return out
 
 
@@ -197,6 +244,7 @@ def main() -> None:
     ap.add_argument("--env-steps", type=int, default=3000, help="env steps per caster")
     ap.add_argument("--lockstep-steps", type=int, default=2000, help="0 skips the lockstep part")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile N env steps per caster (stderr)")
+    ap.add_argument("--vector", default="1,4,16", help="AgvNavVectorEnv sizes to time ('' skips)")
     a = ap.parse_args()
     from rich.console import Console
     from rich.table import Table
@@ -209,6 +257,11 @@ def main() -> None:
         profile_env(a.world, a.profile)
     with console.status("env steps (fast, pybullet) vs the bare casters ..."):
         env_res = bench_env(a.world, a.env_steps)
+    sizes = [int(v) for v in a.vector.split(",") if v.strip()]
+    vec_res = None
+    if sizes:
+        with console.status("vector env vs SyncVectorEnv ..."):
+            vec_res = bench_vector(a.world, sizes)
     lock_res = None
     if a.lockstep_steps > 0:
         with console.status("lockstep over zenoh vs in-process ..."):
@@ -228,11 +281,14 @@ def main() -> None:
               str(env_res["pybullet"]["env_steps_per_s"]), str(fv["env"]), "")
     t.add_row("env step (fast) vs bare rayTestBatch", str(env_res["fast"]["env_steps_per_s"]),
               str(env_res["bare_raytest_scans_per_s"]), str(fv["env_fast_vs_bare_raytest"]), ">= 0.9")
+    for v in vec_res or []:
+        t.add_row(f"AgvNavVectorEnv({v['n']}) vs SyncVectorEnv, robot-steps", str(v["vector_robot_steps_per_s"]),
+                  str(v["sync_robot_steps_per_s"]), str(v["ratio"]), "")
     if lock_res:
         t.add_row("lockstep over zenoh", str(lock_res["zenoh_lockstep_steps_per_s"]),
                   str(lock_res["in_process_lockstep_steps_per_s"]), str(lock_res["ratio"]), ">= 0.5")
     console.print(t)
-    emit({"env": env_res, "lockstep": lock_res, "cpu_count": os.cpu_count()})
+    emit({"env": env_res, "vector": vec_res, "lockstep": lock_res, "cpu_count": os.cpu_count()})
 
 
 if __name__ == "__main__":
