@@ -10,14 +10,15 @@ is contact between the robot body and any obstacle, mover or other robot (pybull
 at distance 0); the robot then stops at its last free pose and stays stopped until reset.
 
 Everything happens in the plane z = PLANE_Z: boxes are prisms from the floor to 0.5 m, while robots
-and cylinders are spheres centred in that plane, which cut it in exactly the right circle. Rays
-against spheres are analytic, against pybullet cylinders they run GJK and cost ~4x more, and the
-contact distance between a sphere in the plane and a prism or another such sphere equals the 2-D
-distance, so collisions stay exact.
+and cylinders are spheres centred in that plane, which cut it in exactly the right circle. pybullet's
+rays against spheres converge in a few GJK steps (to its 1 mm), against pybullet cylinders they cost
+~4x more; the contact distance between a sphere in the plane and a prism or another such sphere
+equals the 2-D distance, so collisions stay exact. The lidar is cast in 2-D by default
+(services/sim/lidar2d.py, exact; ``LidarConfig.caster = "pybullet"`` for rayTestBatch).
 
 Every static shape, mover and robot is its own body (movers and robots are moved with
-``resetBasePositionAndOrientation``); contact tests are pre-filtered by distance so a step costs only
-a few closest-points calls.
+``resetBasePositionAndOrientation``, only when a contact test or a ray test is about to read them);
+contact tests are pre-filtered by distance so a step costs only a few closest-points calls.
 """
 
 from __future__ import annotations

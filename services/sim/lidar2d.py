@@ -2,25 +2,26 @@
 
 Every world here is 2.5-D (services/sim/core.py): boxes and walls are prisms from the floor to
 ``OBSTACLE_HEIGHT``; cylinders, round movers and robots are spheres centred in the lidar plane
-``PLANE_Z``. That plane cuts each shape in exactly its 2-D footprint (a rotated rectangle, or a circle
-of the shape's radius), so a beam in the plane hits what its 2-D ray hits, and the scan is a 2-D
-problem with a closed-form answer per beam and shape:
+``PLANE_Z`` (0 < PLANE_Z < OBSTACLE_HEIGHT: a test holds it). That plane cuts each shape in exactly
+its 2-D footprint (a rotated rectangle, or a circle of the shape's radius), so a beam in the plane
+hits what its 2-D ray hits, and the scan has a closed-form answer per beam and shape:
 
-- a box (walls and the perimeter are boxes too): the slab method in the box's own frame. Per axis the
-  beam is inside the slab |local| <= h between a near and a far distance; it is inside the box between
-  the larger near distance (the entry) and the smaller far one (the exit). This is the ray-segment test
-  against the box's four edges, two parallel edges at a time;
+- a box (walls and the perimeter are boxes too): ray-segment tests against the edges that face the
+  robot (a beam from outside enters a convex box through one of them): the beam hits an edge iff it
+  points between the edge's two ends, at gap / cos(angle to the normal);
 - a circle: the smaller root of |c + t d - C|^2 = R^2.
 
 pybullet's ray-test conventions are kept, so both casters give the same numbers: a beam runs from
-``r0`` (just outside the own body) to ``range_max``; a shape whose interior holds the beam's start is
-not seen (pybullet reports no hit from inside a convex shape, it only sees entries); a range is the
-distance from the robot centre.
+``r0`` (just outside the own body) to ``range_max``; a range is the distance from the robot centre;
+a beam whose start lies inside a shape sees no box from inside, and sees a circle at r0 if it heads
+towards the circle's centre (nothing if it heads out), as pybullet's convex cast does. pybullet itself
+places a surface only to within 1 mm (its cast stops once within 1 mm: btGjkConvexCast), which moves
+a grazing beam's range by more; tests/unit/test_lidar2d.py holds both to that.
 
 The static geometry is packed into arrays once per world; movers and other robots are written into
-their rows before each cast. All beams against all shapes is then one dense [beams, shapes]
-computation (a few dozen numpy calls whatever the number of shapes), after dropping the shapes that
-lie out of range or behind a fan of at most 180 degrees.
+their rows before each cast. A cast is then a few dozen numpy calls whatever the number of shapes:
+every beam against every edge worth testing (not behind the robot, facing it) and every circle.
+:class:`LidarBatch` casts several robots' scans at once, each in its own world.
 """
 
 from __future__ import annotations

@@ -418,3 +418,14 @@ def test_bodies_synced_only_where_read_change_no_transition(monkeypatch, caster)
     assert lazy == eager
     hit = {t[4] for t in lazy if len(t) == 5}
     assert {"static", "mover[0]", "mover[1]"} <= hit  # contacts with walls and both movers were in it
+
+
+def test_the_lidar_plane_cuts_every_shape_in_its_footprint():
+    """The 2-D cast assumes the lidar's plane crosses every box (floor to OBSTACLE_HEIGHT) and holds
+    the centre of every round shape (spheres at PLANE_Z): a lidar mounted above the boxes, or boxes
+    lower than it, would need heights in the cast."""
+    from services.sim.core import PLANE_Z, _z
+    from services.sim.world import OBSTACLE_HEIGHT
+
+    assert 0.0 < PLANE_Z < OBSTACLE_HEIGHT
+    assert _z(CylinderShape(0.0, 0.0, 0.3)) == PLANE_Z
