@@ -263,7 +263,7 @@ def final_rows(final: dict[str, Any]) -> tuple[list[dict[str, Any]], str]:
 
 def describe_eval(s: dict[str, Any]) -> str:
     share = s.get("pid_share")
-    return f"{s['success_rate']:.0%}" + ("" if share is None else f", PID chose {share:.0%}")
+    return f"{s['success_rate']:.1%}" + ("" if share is None else f", PID chose {share:.1%}")
 
 
 class _Screen:
@@ -314,7 +314,7 @@ class _Screen:
         def advance(ep: dict[str, Any]) -> None:
             done["n"] += 1
             done["reached"] += ep["outcome"] == "reached"
-            self.progress.update(t, advance=1, info=f"reached {done['reached'] / done['n']:.0%}")
+            self.progress.update(t, advance=1, info=f"reached {done['reached'] / done['n']:.1%}")
             if transient and done["n"] >= total:
                 self.progress.remove_task(t)
 

@@ -164,7 +164,8 @@ def _curves(ax_ret, ax_steps, runs: list[dict[str, Any]], window: int) -> tuple[
 def _evals(ax, runs: list[dict[str, Any]]) -> None:
     """Periodic evaluations (no exploration) over environment steps: each seed thin, their mean thick,
     each point marked (one evaluation is a point, not an invisible line); each finished seed's final
-    evaluation (more targets, best weights) as a star at its last step. Nothing to show: said so."""
+    evaluation (more targets, best weights) as a star at its last step, and for oddpg the same weights'
+    actor alone as a triangle. Nothing to show: said so."""
     series = [[(e["step"], e["success_rate"]) for e in d["evals"]] for d in runs]
     for s in series:
         if len(runs) > 1:
@@ -179,6 +180,11 @@ def _evals(ax, runs: list[dict[str, Any]]) -> None:
         n = runs[0]["final"].get("episodes", "")
         ax.plot([x for x, _ in finals], [y for _, y in finals], "*", color="tab:red", ms=10, ls="none",
                 label=f"final ({n} targets, best weights)", zorder=3)
+        alone = [(d["final"]["train_steps"], d["final"]["actor_alone"]["success_rate"]) for d in runs
+                 if d["final"] and d["final"].get("train_steps") is not None and d["final"].get("actor_alone")]
+        if alone:  # oddpg: the same weights and targets, the actor without Q-filter and PID
+            ax.plot([x for x, _ in alone], [y for _, y in alone], "v", color="tab:purple", ms=8, ls="none",
+                    label="final, the actor alone", zorder=3)
     if any(series) or finals:
         ax.legend(loc="best", fontsize="small")
         ax.set_xlim(left=0)  # from the start of training: one evaluation is not the whole axis
