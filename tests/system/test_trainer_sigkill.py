@@ -34,6 +34,13 @@ from tests.conftest import child_env
 
 pytestmark = pytest.mark.slow
 
+# the issue's scale by hand: AGV_SIGKILL_SCALE="30,10,40,12000,64,256,20" = first kill 30 s after the
+# first ack, the second 10..40 s after the restart, 12000 steps per actor, 64 per batch, the default
+# outbox, checkpoints every 20 s after the first restart
+_SCALE = [float(x) for x in os.environ.get("AGV_SIGKILL_SCALE", "5,1,6,1600,32,8,2").split(",")]
+KILL_1, KILL_2_MIN, KILL_2_MAX = _SCALE[:3]
+STEPS, PER_BATCH, OUTBOX, CHECKPOINT_EVERY = (str(int(x)) for x in _SCALE[3:7])
+
 
 def _digests(obs, act, rew, next_obs, term, trunc) -> list[bytes]:
     """One digest per transition, from exactly what the replay stores."""
@@ -115,7 +122,7 @@ def test_trainer_sigkilled_twice_loses_nothing_and_takes_each_batch_once(tmp_pat
     # small batches and a small outbox: a dead trainer soon has the actors waiting, not dropping
     actors = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "actor", "--n", "2", "--ns", ns, "--hidden", "32,32",
-         "--steps-per-batch", "32", "--max-steps", "1600", "--outbox", "8", "--resend-after", "2",
+         "--steps-per-batch", PER_BATCH, "--max-steps", STEPS, "--outbox", OUTBOX, "--resend-after", "2",
          "--drain-timeout", "120", "--wait-trainer", "60"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     actor_err: list[str] = []
@@ -129,27 +136,37 @@ def test_trainer_sigkilled_twice_loses_nothing_and_takes_each_batch_once(tmp_pat
         logs.append(log)
         p = subprocess.Popen(trainer_cmd + extra, env=env, stdout=subprocess.DEVNULL, stderr=open(log, "w"))
         procs.append(p)
-        _wait(lambda: set(witness.trainers) - seen or p.poll() is not None, 150, "the trainer's first ack")
+        _wait(lambda: set(witness.trainers) - seen or p.poll() is not None, 300, "the trainer's first ack")
         assert p.poll() is None, log.read_text()
         return p, (set(witness.trainers) - seen).pop()
 
     figures = {}
     try:
         t1, _ = start_trainer(["--checkpoint-every", "600"])
-        time.sleep(5.0)  # before any periodic checkpoint
+        total = 2 * int(STEPS) // int(PER_BATCH)  # batches the two actors will make
+
+        def until(seconds: float, fraction: float) -> None:
+            """Whichever comes first: ``seconds`` pass, or the actors publish ``fraction`` of their
+            batches (a fast machine would otherwise finish before the kill)."""
+            end = time.monotonic() + seconds
+            while time.monotonic() < end and witness.unique() < fraction * total:
+                time.sleep(0.02)
+
+        until(KILL_1, 0.3)  # before any periodic checkpoint
         t1.send_signal(signal.SIGKILL)
         t1.wait(10)
         figures["published_at_kill_1"] = witness.unique()
         figures["unacknowledged_at_kill_1"] = witness.unacknowledged()
-        t2, _ = start_trainer(["--checkpoint-every", "2"])
-        time.sleep(random.uniform(1.0, 6.0))  # now the kill may land on or around a checkpoint
+        t2, _ = start_trainer(["--checkpoint-every", CHECKPOINT_EVERY])
+        figures["kill_2_after_s"] = k2 = round(random.uniform(KILL_2_MIN, KILL_2_MAX), 2)
+        until(k2, random.uniform(0.5, 0.85))  # now the kill may land on or around a checkpoint
         t2.send_signal(signal.SIGKILL)
         t2.wait(10)
         figures["published_at_kill_2"] = witness.unique()
         figures["unacknowledged_at_kill_2"] = witness.unacknowledged()
         assert actors.poll() is None, "the actors finished before the second kill: give them more steps"
-        t3, _ = start_trainer(["--checkpoint-every", "2"])
-        actors.wait(timeout=240)
+        t3, _ = start_trainer(["--checkpoint-every", CHECKPOINT_EVERY])
+        actors.wait(timeout=240 + int(STEPS) / 10)
         time.sleep(0.5)
         t3.send_signal(signal.SIGINT)
         t3.wait(60)
