@@ -131,6 +131,6 @@ def test_an_unsupervised_or_grandchild_process_does_not_beat(tmp_path, monkeypat
     Heartbeat(period=0.0).beat()
     assert f.exists()
     f.unlink()
-    monkeypatch.setenv(SUPERVISOR_PID_ENV, "1")  # the env was inherited from someone else's child
+    monkeypatch.setenv(SUPERVISOR_PID_ENV, str(os.getppid() + 1))  # inherited from someone else's child (not "1": a detached pytest's parent is init)
     Heartbeat(period=0.0).beat()
     assert not f.exists()
