@@ -301,7 +301,8 @@ def rollouts(ctx: PlanningContext, policy, s: np.ndarray, g: np.ndarray, n: int,
 def rollout(ctx: PlanningContext, policy, s: np.ndarray, g: np.ndarray, n: int,
             deterministic: bool, stall_steps: int = 0, connect_visible: bool = False,
             shorten: tuple[float, ...] = ()) -> list[np.ndarray]:
-    """n rollouts of a policy at once (a batch); the valid raw point lists (start ... goal)."""
+    """n rollouts of a policy at once (a batch); the raw point lists (start ... goal) of those that
+    reached the goal (:func:`rollouts` says how each one ended)."""
     return [r.points for r in rollouts(ctx, policy, s, g, n, deterministic, stall_steps, connect_visible, shorten)
             if r.reached]
 
@@ -354,7 +355,7 @@ class PolicyPlanner:
                 if r.reached and segments_valid(ctx, pts):
                     cands.append((polyline_length(pts), pts, r.shortened))
                 else:
-                    ends.append(r.end if r.reached is False else "invalid segment")
+                    ends.append("invalid segment" if r.reached else r.end)
             if cands:
                 _, pts, shortened = min(cands, key=lambda c: c[0])
                 return pts, ("retry" if (shortened or not det) else "policy"), ""

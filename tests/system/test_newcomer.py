@@ -336,8 +336,11 @@ def test_weights_kind_reads_the_shipped_files():
 
     root = Path(__file__).resolve().parents[2] / "services"
     for f in (root / "global_planner" / "weights").glob("*.safetensors"):
-        assert weights_kind(str(f)) == (f.stem, "planner")
-        assert weights_mismatch(str(f), "planner", f.stem) is None
+        algo, part = weights_kind(str(f))
+        # sac_paper.safetensors is SAC trained on the paper's state: its algo is "sac", and the
+        # planner that loads it is named "sac-paper"
+        assert part == "planner" and f.stem.startswith(algo)
+        assert weights_mismatch(str(f), "planner", f.stem.replace("_", "-")) is None
     for f in (root / "local_controller" / "weights").glob("*.safetensors"):
         algo, part = weights_kind(str(f))
         assert part == "controller" and f.stem.startswith(algo)
