@@ -282,11 +282,32 @@ class SimCore:
             self.robots[name] = st
         self._angles = lidar.angles()
         self._r0 = robot.radius + 0.005  # rays start just outside the own body
-        # the 2-D caster sees what rayTestBatch sees: statics, movers and the other robots
-        self.lidar2d = (Lidar2D(self.world.statics, [m.shape for m in self.movers], self._angles, self._r0,
-                                lidar.range_max, len(self.robots) - 1, robot.radius)
-                        if lidar.caster == "fast" else None)
+        self.lidar2d = self._make_lidar2d()
         self.reset(seed)
+
+    def _make_lidar2d(self) -> Lidar2D | None:
+        # the 2-D caster sees what rayTestBatch sees: statics, movers and the other robots
+        if self.lidar_cfg.caster != "fast":
+            return None
+        return Lidar2D(self.world.statics, [m.shape for m in self.movers], self._angles, self._r0,
+                       self.lidar_cfg.range_max, len(self.robots) - 1, self.robot_cfg.radius)
+
+    def set_world(self, world: World | str | Path) -> None:
+        """Swap in another world on the same pybullet client (training across generated worlds).
+
+        resetSimulation drops every body and collision shape of this client, so nothing leaks over
+        many swaps; the robots get new bodies under the same names, and the world is reset (time 0,
+        every robot at the new world's start, the current seed)."""
+        self.world = world if isinstance(world, World) else load_world(world)
+        self.p.resetSimulation(physicsClientId=self.cid)
+        self._pending.clear()
+        self._grid = None
+        self._build_statics()
+        self._build_movers()
+        for st in self.robots.values():
+            st.body = self._robot_body()
+        self.lidar2d = self._make_lidar2d()
+        self.reset(self.seed)
 
     # ------------------------------------------------------------------ building
     def _build_statics(self) -> None:
@@ -331,9 +352,12 @@ class SimCore:
         return list(self.robots)
 
     def reset(self, seed: int | None = None, start: Sequence[float] | None = None,
-              goal: Sequence[float] | None = None, robot: str | None = None) -> None:
+              goal: Sequence[float] | None = None, robot: str | None = None,
+              range_bias: float | None = None) -> None:
         """Start over. ``start`` = (x, y[, theta]) and ``goal`` = (x, y) apply to ``robot`` (or the
-        first robot when robot is None); ``seed`` seeds the lidar noise (robot i gets [seed, i])."""
+        first robot when robot is None); ``seed`` seeds the lidar noise (robot i gets [seed, i]).
+        ``range_bias`` sets the episode's lidar bias of every reset robot exactly (a training draw)
+        instead of drawing it within +-LidarConfig.range_bias."""
         if seed is not None:
             self.seed = int(seed)
         names = self.robot_names
@@ -358,10 +382,14 @@ class SimCore:
             st.rng = np.random.default_rng([self.seed, i])
             b = self.lidar_cfg.range_bias  # its own stream, so the per-beam noise is the same with or without it
             st.range_bias = float(np.random.default_rng([self.seed, i, 1]).uniform(-b, b)) if b > 0 else 0.0
+            if range_bias is not None:
+                st.range_bias = float(range_bias)
             if self.odom_noise.enabled:  # its own stream: the lidar's noise is the same with it on or off
                 st.odom_rng = np.random.default_rng([self.seed, i, 2])
                 st.drift = self.odom_noise.heading_drift * (1.0 if st.odom_rng.random() < 0.5 else -1.0)
                 st.odom, st.odom_vw = st.pose, (0.0, 0.0)
+            else:  # noise turned off between episodes (a training draw): no stale dead-reckoned pose
+                st.odom, st.odom_rng, st.drift = None, None, 0.0
             if name == target:
                 st.goal = None if goal is None else (float(goal[0]), float(goal[1]))
             self._place_robot(st)

@@ -108,16 +108,10 @@ class AgvNavEnv(gym.Env):
         self._fixed_start = None if start is None else tuple(float(v) for v in start)
         self._fixed_goal = None if goal is None else (float(goal[0]), float(goal[1]))
         self.obs_builder = ObservationBuilder(observation)
+        self.obs_cfg = observation
         self.action_space = gym.spaces.Box(np.array([robot.v_min, -robot.w_max], np.float32),
                                            np.array([robot.v_max, robot.w_max], np.float32), dtype=np.float32)
-        span = float(math.hypot(self.world.bounds[2] - self.world.bounds[0],
-                                self.world.bounds[3] - self.world.bounds[1])) / observation.target_scale
-        nl = observation.n_bins * observation.n_stack
-        low = np.concatenate([np.zeros(nl), [robot.v_min, -robot.w_max, -span, -span]]).astype(np.float32)
-        high = np.concatenate([np.ones(nl), [robot.v_max, robot.w_max, span, span]]).astype(np.float32)
-        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
-        self._free = self._inflated_free()
-        self._reach_cache: dict[tuple[int, int], np.ndarray] = {}
+        self._world_derived()
         self.goal: tuple[float, float] = (0.0, 0.0)
         self.start: tuple[float, float, float] = self.world.start
         self.last_scan = np.full(lidar.n_beams, np.inf, np.float32)
@@ -127,6 +121,28 @@ class AgvNavEnv(gym.Env):
         self.steps = 0
         self.episode_return = 0.0
         self.outcome: str | None = None
+
+    def _world_derived(self) -> None:
+        """What follows from the world: the observation bounds (the target's span) and the free space."""
+        robot, observation = self.robot_cfg, self.obs_cfg
+        span = float(math.hypot(self.world.bounds[2] - self.world.bounds[0],
+                                self.world.bounds[3] - self.world.bounds[1])) / observation.target_scale
+        nl = observation.n_bins * observation.n_stack
+        low = np.concatenate([np.zeros(nl), [robot.v_min, -robot.w_max, -span, -span]]).astype(np.float32)
+        high = np.concatenate([np.ones(nl), [robot.v_max, robot.w_max, span, span]]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._free = self._inflated_free()
+        self._reach_cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def set_world(self, world: str | Path | World) -> None:
+        """Swap the world on the same pybullet client (SimCore.set_world); the next reset() uses it.
+
+        The observation keeps its shape; only the target's clip bounds follow the world's size."""
+        self.core.set_world(world)
+        self.world = self.core.world
+        self.start = self.world.start
+        self.outcome = None
+        self._world_derived()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -237,7 +253,9 @@ class AgvNavEnv(gym.Env):
         if goal is None:
             goal = self.sample_goal(start[:2], rng)
         self.start, self.goal = start, (float(goal[0]), float(goal[1]))
-        self.core.reset(seed=int(rng.integers(2**31)), start=start, goal=self.goal)
+        # "range_bias": this episode's lidar bias exactly (a training draw; SimCore.reset)
+        self.core.reset(seed=int(rng.integers(2**31)), start=start, goal=self.goal,
+                        range_bias=options.get("range_bias"))
         self.last_scan = self.core.scan()
         self.min_range = float(self.last_scan.min())
         self.obs_builder.reset(self.last_scan)

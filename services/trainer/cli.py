@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Any
@@ -11,7 +12,7 @@ import typer
 
 from services.cliutil import fail
 from services.local_controller.core import CONTROLLERS
-from services.trainer.recipe import LOCAL_ALGOS, RECIPE, UTD_BY_ALGO, LocalTrainConfig
+from services.trainer.recipe import CURRICULA, LOCAL_ALGOS, RECIPE, SENSOR_MODES, UTD_BY_ALGO, LocalTrainConfig
 
 # `agv train local`'s defaults come from services/trainer/recipe.py (the ablation's recipe: README,
 # MODEL_CARD_oddpg_nobc.md), so `agv train local --algo oddpg|ddpg --seed S` is that run; an option
@@ -59,6 +60,26 @@ def register(app: typer.Typer) -> None:
         noise: Annotated[str, typer.Option(help="oddpg/ddpg exploration noise: gaussian or ou")] = RECIPE.noise,
         noise_std: Annotated[float, typer.Option(help="oddpg/ddpg noise scale (normalised action units)")] = RECIPE.noise_std,
         init: Annotated[Path | None, typer.Option(help="start from these weights (fine-tuning; --hidden must match)")] = None,
+        world_every: Annotated[int, typer.Option(
+            help="generated worlds (gen:FAMILY without a seed in --world): episodes per drawn world")] = _LOOP.world_every,
+        sensors: Annotated[str, typer.Option(
+            help="generated worlds: random (per-episode lidar / odometry draws from the ranges) or fixed")] = _LOOP.sensors,
+        lidar_noise_range: Annotated[str, typer.Option(help="generated worlds: LO,HI lidar noise sigma (m)")]
+            = _pair(_LOOP.lidar_noise_range),
+        lidar_dropout_range: Annotated[str, typer.Option(help="generated worlds: LO,HI beam dropout probability")]
+            = _pair(_LOOP.lidar_dropout_range),
+        lidar_bias_range: Annotated[str, typer.Option(help="generated worlds: LO,HI lidar range bias (m)")]
+            = _pair(_LOOP.lidar_bias_range),
+        odom_noise: Annotated[str, typer.Option(
+            help="generated worlds: VELOCITY_ERROR,DRIFT_DEG_S maxima, each drawn in [0, max] per episode "
+                 "(0,0 = off)")] = _pair(_LOOP.odom_noise),
+        curriculum: Annotated[str, typer.Option(help="generated worlds: " + " or ".join(CURRICULA))] = _LOOP.curriculum,
+        curriculum_steps: Annotated[int, typer.Option(
+            help="open-to-narrow: env steps until the full ranges")] = _LOOP.curriculum_steps,
+        eval_worlds: Annotated[int, typer.Option(
+            help="generated worlds: fixed evaluation worlds per generated family")] = _LOOP.eval_worlds,
+        goal_max_distance: Annotated[float, typer.Option(
+            help="generated worlds: farthest target (m, straight line)")] = _LOOP.goal_max_distance,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
         """Train a local controller in-process (actor + learner) on AgvNavEnv; prints the final evaluation JSON.
@@ -77,6 +98,8 @@ def register(app: typer.Typer) -> None:
         if starts not in ("origin", "random"):
             fail(f"--starts must be origin or random, got {starts!r}")
         _check_world(world)
+        gen = _gen_options(world, seed, world_every, sensors, lidar_noise_range, lidar_dropout_range,
+                           lidar_bias_range, odom_noise, curriculum, curriculum_steps, eval_worlds, goal_max_distance)
         try:
             layers = tuple(int(h) for h in hidden.split(","))
             assert layers and min(layers) > 0
@@ -88,7 +111,7 @@ def register(app: typer.Typer) -> None:
                                         batch_size=batch_size, eval_every=eval_every, eval_episodes=eval_episodes,
                                         final_eval=final_eval, goals=goals, time_penalty=time_penalty,
                                         proximity_penalty=proximity_penalty, init=str(init or ""), starts=starts,
-                                        **loop)
+                                        **loop, **gen)
         # the algorithm options: what was set, or the recipe's; None = the algorithm config's own default
         kw: dict[str, Any] = {"hidden": layers}
         if algo == "oddpg":
@@ -271,6 +294,58 @@ def _register_plan_figures(app: typer.Typer) -> None:
             fail(f"cannot evaluate or plot {', '.join(map(str, runs))}: {e}")
         for p in paths:
             typer.echo(str(p))
+
+
+def _pair(v: tuple[float, float]) -> str:
+    return f"{v[0]:g},{v[1]:g}"
+
+
+def _parse_range(flag: str, text: str, lo: float, hi: float) -> tuple[float, float]:
+    """``LO,HI`` with lo <= LO <= HI <= hi, else one line and exit 2."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        a, b = (float(p) for p in parts)
+    except ValueError:
+        fail(f"{flag} must be LO,HI (two numbers), got {text!r}")
+    if not (math.isfinite(a) and math.isfinite(b) and lo <= a <= b <= hi):
+        fail(f"{flag} must be LO,HI with {lo:g} <= LO <= HI <= {hi:g}, got {text!r}")
+    return a, b
+
+
+def _gen_options(world: str, seed: int, world_every: int, sensors: str, noise: str, dropout: str, bias: str,
+                 odom: str, curriculum: str, curriculum_steps: int, eval_worlds: int,
+                 goal_max: float) -> dict[str, Any]:
+    """The checked options of training across generated worlds (LocalTrainConfig fields)."""
+    from services.trainer.worlds import uses_schedule
+
+    if world_every <= 0 or curriculum_steps <= 0 or not 1 <= eval_worlds <= 100:
+        fail("--world-every and --curriculum-steps must be positive, --eval-worlds 1..100")
+    if sensors not in SENSOR_MODES:
+        fail(f"--sensors must be one of {', '.join(SENSOR_MODES)}, got {sensors!r}")
+    if curriculum not in CURRICULA:
+        fail(f"--curriculum must be one of {', '.join(CURRICULA)}, got {curriculum!r}")
+    if not (math.isfinite(goal_max) and goal_max > 1.0):
+        fail(f"--goal-max-distance must be above 1 m (the nearest target), got {goal_max}")
+    if uses_schedule(world) and seed < 0:
+        fail(f"--seed must be >= 0 with generated worlds (it seeds their draws), got {seed}")
+    opts = {"world_every": world_every, "sensors": sensors, "curriculum": curriculum,
+            "curriculum_steps": curriculum_steps, "eval_worlds": eval_worlds, "goal_max_distance": goal_max,
+            "lidar_noise_range": _parse_range("--lidar-noise-range", noise, 0.0, 0.5),
+            "lidar_dropout_range": _parse_range("--lidar-dropout-range", dropout, 0.0, 0.5),
+            "lidar_bias_range": _parse_range("--lidar-bias-range", bias, -0.5, 0.5)}
+    opts["odom_noise"] = _parse_odom(odom)
+    return opts
+
+
+def _parse_odom(text: str) -> tuple[float, float]:
+    """``VELOCITY_ERROR,DRIFT_DEG_S`` maxima: 0..0.5 (a fraction) and 0..10 deg/s."""
+    try:
+        ve, dr = (float(p) for p in text.split(","))
+    except ValueError:
+        fail(f"--odom-noise must be VELOCITY_ERROR,DRIFT_DEG_S (e.g. 0.02,0.5), got {text!r}")
+    if not (math.isfinite(ve) and 0.0 <= ve <= 0.5 and math.isfinite(dr) and 0.0 <= dr <= 10.0):
+        fail(f"--odom-noise: the velocity error must be 0..0.5 and the drift 0..10 deg/s, got {text!r}")
+    return ve, dr
 
 
 def _check_world(world: str, training: bool = True) -> None:

@@ -128,7 +128,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
     from services.sim.env import RewardConfig
     from services.trainer.actor import Actor
     from services.trainer.algos import LOCAL_ALGOS, load_init, read_init
-    from services.trainer.envs import make_env, reset_options
+    from services.trainer.envs import reset_options
     from services.trainer.learner import Learner, LearnerConfig
 
     torch.set_num_threads(1)
@@ -136,8 +136,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
     opts = algo_options(cfg, **options)
     out.mkdir(parents=True, exist_ok=True)
     reward = RewardConfig(time_penalty=cfg.time_penalty, proximity_penalty=cfg.proximity_penalty)
-    env = make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward)
-    eval_env = make_env(cfg.world, cfg.goals, reward=reward)
+    env, eval_env = make_envs(cfg, reward)
     obs_dim = int(env.observation_space.shape[0])
     low, high = env.action_space.low, env.action_space.high
     parts = LOCAL_ALGOS[cfg.algo](obs_dim, low, high, cfg.seed, cfg.steps, batch_size=cfg.batch_size, **opts)
@@ -151,6 +150,8 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
                   reset_options=lambda rng: reset_options(cfg.starts), n_step=parts.n_step)
     jl = JsonlLog(out / "log.jsonl")
     jl.write("config", algo=cfg.algo, train=asdict(cfg), algo_config=parts.config, extra=opts)
+    if hasattr(eval_env, "names"):  # training across generated worlds: the fixed evaluation set
+        jl.write("eval_worlds", worlds=list(eval_env.names))
     meta = {"seed": cfg.seed, "train": asdict(cfg), "options": opts}
     t0 = time.monotonic()
     best = (-1.0, 0)
@@ -184,12 +185,12 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
                     loss_sums[k] = loss_sums.get(k, 0.0) + v
             if actor.steps % cfg.sync_every < cfg.chunk and learner.ready:
                 policy.load(learner.weights())
-            for ep in o.episodes:
+            for ep, info in zip(o.episodes, o.infos, strict=True):
                 guided = policy.episode_guided(ep.length)
                 recent.append((ep.outcome, ep.length, guided))
                 jl.write("episode", episode=ep.episode, step=actor.steps, ret=ep.ret, steps=ep.length,
                          outcome=ep.outcome, pid_share=guided / ep.length, version=ep.policy_version,
-                         wall=time.monotonic() - t0)
+                         wall=time.monotonic() - t0, **_world_fields(info))
             if actor.steps >= next_log:
                 next_log += cfg.log_every
                 wall = time.monotonic() - t0
@@ -221,6 +222,23 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
         jl.close()
         env.close()
         eval_env.close()
+
+
+def make_envs(cfg: LocalTrainConfig, reward: Any) -> tuple[Any, Any]:
+    """(training env, evaluation env): drawn generated worlds and a fixed evaluation set where --world
+    names a generated family without a seed (services/trainer/worlds.py), else the named worlds."""
+    from services.trainer.envs import make_env
+    from services.trainer.worlds import make_eval_env, make_train_env, uses_schedule
+
+    if uses_schedule(cfg.world):
+        return make_train_env(cfg, reward), make_eval_env(cfg, reward)
+    return (make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward),
+            make_env(cfg.world, cfg.goals, reward=reward))
+
+
+def _world_fields(info: dict[str, Any]) -> dict[str, Any]:
+    """The episode's world and sensor draws, for its log line (training across worlds only)."""
+    return {k: info[k] for k in ("world", "sensors") if k in info}
 
 
 def final_evaluation(env: Any, cfg: LocalTrainConfig, weights: Path,

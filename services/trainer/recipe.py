@@ -22,7 +22,9 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-LOCAL_ALGOS = ("oddpg", "ddpg", "dqn")  # the keys of algos.LOCAL_ALGOS (that module imports torch)
+LOCAL_ALGOS = ("oddpg", "ddpg", "dqn")
+CURRICULA = ("none", "open-to-narrow")
+SENSOR_MODES = ("random", "fixed")  # the keys of algos.LOCAL_ALGOS (that module imports torch)
 
 # the recipe's update-to-data ratio where an algorithm's differs: DQN's shipped run (MODEL_CARD_dqn.md)
 # used 0.5
@@ -51,6 +53,20 @@ class LocalTrainConfig:
     proximity_penalty: float = 0.0  # shaping: up to this much per step near obstacles (0 = eq. (3))
     init: str = ""                # weights file to start from (fine-tuning); "" = fresh networks
     starts: str = "origin"        # training episodes start at the origin (the paper) or "random"
+    # training across generated worlds (services/trainer/worlds.py): used only where --world names a
+    # generated family without a seed (gen:mixed, gen:warehouse:aisle=1.0, ...); fixed-world runs (the
+    # paper's open8x8, the ablation) are untouched by every field below
+    world_every: int = 10         # episodes per drawn world (a swap costs ~30 ms, an episode ~2-20 s)
+    sensors: str = "random"       # "random": per-episode lidar / odometry draws from the ranges below; "fixed"
+    # per-episode draws, each uniform in [lo, hi]; they cover the benchmark's sigma 0.01 m and 1 % dropouts
+    lidar_noise_range: tuple[float, float] = (0.005, 0.02)   # m, Gaussian sigma on every return
+    lidar_dropout_range: tuple[float, float] = (0.0, 0.02)   # probability a beam returns nothing
+    lidar_bias_range: tuple[float, float] = (-0.02, 0.02)    # m added to every return of the episode
+    odom_noise: tuple[float, float] = (0.0, 0.0)  # max velocity error, max heading drift (deg/s); 0 = off
+    curriculum: str = "none"      # or "open-to-narrow": wide aisles, few obstacles, no movers first
+    curriculum_steps: int = 100_000  # env steps over which open-to-narrow reaches the full ranges
+    eval_worlds: int = 8          # fixed generated evaluation worlds per generated family named
+    goal_max_distance: float = 4.0  # m, straight line: drawn worlds' targets (a waypoint's reach, not a maze)
 
     @classmethod
     def for_algo(cls, algo: str, **kw: Any) -> LocalTrainConfig:
