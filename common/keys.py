@@ -124,6 +124,50 @@ class Keys:
         return Keys(self.ns, robot)
 
 
+ANY = "*"  # one key chunk of any value
+
+
+@dataclass(frozen=True)
+class KeyPatterns:
+    """Key expressions that match a key of every robot, algorithm, actor or node of one namespace:
+    what a router's access-control rule names (services/security/roles.py). A concrete key from
+    :class:`Keys` of the same namespace is included in the pattern of the same name."""
+
+    ns: str = DEFAULT_NS
+
+    def __post_init__(self) -> None:
+        check_chunk(self.ns, "namespace")
+
+    def _r(self, leaf: str) -> str:
+        return f"{self.ns}/{ANY}/{leaf}"
+
+    odom = property(lambda self: self._r("odom"))
+    laser_scan = property(lambda self: self._r("laser_scan"))
+    ground_truth = property(lambda self: self._r("ground_truth"))
+    cmd_vel = property(lambda self: self._r("cmd_vel"))
+    goal = property(lambda self: self._r("goal"))
+    waypoints = property(lambda self: self._r("waypoints"))
+    replan = property(lambda self: self._r("replan"))
+    nav_status = property(lambda self: self._r("nav_status"))
+    sim_reset = property(lambda self: self._r("sim/reset"))
+    map = property(lambda self: Keys(self.ns).map)
+    experience = property(lambda self: Keys(self.ns).experience_all())  # the trainer's acks included
+    experience_ack = property(lambda self: f"{self.ns}/experience/{ANY}/{ACK_LEAF}")
+    episodes = property(lambda self: Keys(self.ns).episodes_all())
+    policy = property(lambda self: f"{self.ns}/policy/{ANY}")
+    alive_all = property(lambda self: Keys(self.ns).alive_all)
+    robot_alive_all = property(lambda self: Keys(self.ns).robot_alive_all)
+    everything = property(lambda self: Keys(self.ns).everything)
+
+    def alive(self, service: str) -> str:
+        """Every liveliness token of ``service``: ``{ns}/alive/{service}/*``."""
+        return f"{self.ns}/alive/{check_chunk(service, 'service')}/{ANY}"
+
+    def robot_alive(self, service: str) -> str:
+        """Every per-robot token of ``service``: ``{ns}/*/alive/{service}/*``."""
+        return f"{self.ns}/{ANY}/alive/{check_chunk(service, 'service')}/{ANY}"
+
+
 _ROBOT_LEAVES: dict[str, type[m.Message]] = {
     "odom": m.Odometry,
     "ground_truth": m.Odometry,

@@ -1,0 +1,251 @@
+"""Roles on the bus, enforced by the router (issue 16, deliverable 1).
+
+One table, :data:`ROLES`, says what each role may do on the key space of one namespace; from it
+come the router's ``access_control`` block (default deny), the shipped
+``deploy/zenoh/router-roles.json5`` and ``client-<role>.json5`` files, and what ``agv up --secure``
+runs. A service proves its role with zenoh's user/password authentication: the user name is the
+role's name, and the router's ACL subject for a role matches that user name only.
+
+What each column lets a role do, in the terms of zenoh's ACL (``ingress``: from that client into
+the router; ``egress``: from the router out to that client):
+
+- ``publishes``: put (ingress);
+- ``reads``: declare a subscriber (ingress) and receive puts (egress);
+- ``serves``: declare a queryable (ingress), receive queries (egress) and reply (ingress);
+- ``asks``: query (ingress) and receive the replies (egress);
+- ``never``: puts refused even inside a ``publishes`` pattern (an explicit deny wins in zenoh);
+- ``services``: the liveliness tokens it may declare (``{ns}/alive/{service}/*``, and
+  ``{ns}/*/alive/{service}/*`` for a service that serves a robot).
+
+Every role may also query and watch the liveliness tokens of its namespace (who is alive: `agv goal`
+and `agv topics` ask), and it learns which keys others subscribe to or answer inside the namespace
+(declarations), so its publishers see their subscribers. Nothing outside the namespace passes.
+
+Names in the table are :class:`common.keys.KeyPatterns` attributes, so no key string is written
+here. Regenerate the shipped files with ``python -m services.security.roles deploy/zenoh``; a test
+checks that they equal what this module generates.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import secrets
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.keys import DEFAULT_NS, KeyPatterns
+from common.node import ROBOT_SERVICES
+
+
+@dataclass(frozen=True)
+class Role:
+    does: str  # one line: who runs as this role
+    publishes: tuple[str, ...] = ()
+    reads: tuple[str, ...] = ()
+    serves: tuple[str, ...] = ()
+    asks: tuple[str, ...] = ()
+    never: tuple[str, ...] = ()
+    services: tuple[str, ...] = ()
+
+
+ROLES: dict[str, Role] = {
+    "sim": Role("agv sim", publishes=("odom", "laser_scan", "ground_truth", "replan", "map"), reads=("cmd_vel",),
+                serves=("map", "sim_reset"), services=("sim",)),
+    "planner": Role("agv planner", publishes=("waypoints", "nav_status"), reads=("map", "odom", "goal", "replan"),
+                    serves=("waypoints",), asks=("map",), services=("global_planner",)),
+    "controller": Role("agv controller", publishes=("cmd_vel", "nav_status", "replan"),
+                       reads=("odom", "laser_scan", "waypoints", "replan"), asks=("waypoints",),
+                       services=("local_controller",)),
+    "trainer": Role("agv trainer", publishes=("policy", "experience_ack"), reads=("experience", "episodes"),
+                    serves=("policy",), services=("trainer",)),
+    "actor": Role("agv actor", publishes=("experience", "episodes"), never=("experience_ack",),
+                  reads=("policy", "experience_ack"), asks=("policy",), services=("actor",)),
+    "recorder": Role("agv record", reads=("everything",), asks=("map",), services=("recorder",)),
+    "operator": Role("agv goal, agv eval --distributed, teleop", publishes=("goal", "cmd_vel"), reads=("everything",),
+                     asks=("map", "waypoints", "policy", "sim_reset")),
+    "viewer": Role("agv topics, agv echo, dashboards", reads=("everything",), asks=("map", "waypoints", "policy")),
+}
+ROLE_NAMES = tuple(ROLES)
+
+DEPLOY_LISTEN = "tcp/0.0.0.0:7447"  # inside the router's container (deploy/ files address containers)
+DEPLOY_CONNECT = "tcp/router:7447"  # the compose service name
+DEPLOY_CREDENTIALS = "/run/secrets/zenoh_credentials"
+PLACEHOLDER_PASSWORD = "CHANGE-ME"
+
+_LIVELINESS_READ = ("liveliness_query", "declare_liveliness_subscriber")
+
+
+def _rule(rid: str, messages: list[str], flow: str, keys: list[str], permission: str = "allow") -> dict[str, Any]:
+    return {"id": rid, "messages": messages, "flows": [flow], "permission": permission, "key_exprs": keys}
+
+
+def access_control(ns: str = DEFAULT_NS) -> dict[str, Any]:
+    """The router's ``access_control`` block for namespace ``ns``: default deny, one subject per role
+    (matched by user name), and for each role exactly the rules of its row in :data:`ROLES`."""
+    p = KeyPatterns(ns)
+
+    def keys(names: tuple[str, ...]) -> list[str]:
+        return [getattr(p, n) for n in names]
+
+    rules = [
+        _rule("any-liveliness", list(_LIVELINESS_READ), "ingress", [p.alive_all, p.robot_alive_all]),
+        _rule("any-declarations", ["declare_subscriber", "declare_queryable", "liveliness_token"], "egress",
+              [p.everything]),
+    ]
+    policies = []
+    for name, role in ROLES.items():
+        own: list[dict[str, Any]] = []
+        if role.publishes:
+            own.append(_rule(f"{name}-publishes", ["put"], "ingress", keys(role.publishes)))
+        if role.never:
+            own.append(_rule(f"{name}-never", ["put", "delete"], "ingress", keys(role.never), "deny"))
+        if role.reads:
+            own.append(_rule(f"{name}-subscribes", ["declare_subscriber"], "ingress", keys(role.reads)))
+            own.append(_rule(f"{name}-receives", ["put"], "egress", keys(role.reads)))
+        if role.serves:
+            own.append(_rule(f"{name}-serves", ["declare_queryable", "reply"], "ingress", keys(role.serves)))
+            own.append(_rule(f"{name}-is-asked", ["query"], "egress", keys(role.serves)))
+        if role.asks:
+            own.append(_rule(f"{name}-asks", ["query"], "ingress", keys(role.asks)))
+            own.append(_rule(f"{name}-is-answered", ["reply"], "egress", keys(role.asks)))
+        if role.services:
+            tokens = [t for s in role.services
+                      for t in ((p.alive(s), p.robot_alive(s)) if s in ROBOT_SERVICES else (p.alive(s),))]
+            own.append(_rule(f"{name}-alive", ["liveliness_token"], "ingress", tokens))
+        rules += own
+        policies.append({"id": name, "rules": ["any-liveliness", "any-declarations", *(r["id"] for r in own)],
+                         "subjects": [name]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": name, "usernames": [name]} for name in ROLES],
+        "policies": policies,
+    }
+
+
+def router_config(ns: str = DEFAULT_NS, listen: str = DEPLOY_LISTEN,
+                  dictionary_file: str = DEPLOY_CREDENTIALS) -> dict[str, Any]:
+    """A router that admits only the users of ``dictionary_file`` and gives each its role's keys."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "access_control": access_control(ns),
+    }
+
+
+def client_config(role: str, connect: str = DEPLOY_CONNECT, password: str = PLACEHOLDER_PASSWORD,
+                  timeout_ms: int = -1) -> dict[str, Any]:
+    """A client of the roles router that logs in as ``role`` (timeout_ms -1: wait for the router)."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLE_NAMES)}, not {role!r}")
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [connect], "timeout_ms": timeout_ms, "exit_on_failure": False,
+                    "retry": {"period_init_ms": 500, "period_max_ms": 4000, "period_increase_factor": 2}},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": role, "password": password}}},
+    }
+
+
+# ---------------------------------------------------------------------------- json5 text
+
+_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _fmt(value: Any, indent: int = 0) -> str:
+    pad, inner = "  " * indent, "  " * (indent + 1)
+    if isinstance(value, dict):
+        flat = [f"{k if _IDENT.match(k) else json.dumps(k)}: {_fmt(v, indent + 1)}" for k, v in value.items()]
+        if all("\n" not in f for f in flat) and len(pad) + sum(map(len, flat)) < 90:  # short: one line
+            return "{ " + ", ".join(flat) + " }"
+        items = [f"{inner}{k if _IDENT.match(k) else json.dumps(k)}: {_fmt(v, indent + 1)}," for k, v in value.items()]
+        return "{\n" + "\n".join(items) + f"\n{pad}}}"
+    if isinstance(value, list) and any(isinstance(v, (dict, list)) for v in value):
+        return "[\n" + "\n".join(f"{inner}{_fmt(v, indent + 1)}," for v in value) + f"\n{pad}]"
+    if isinstance(value, list):
+        return "[" + ", ".join(json.dumps(v) for v in value) + "]"
+    return json.dumps(value)
+
+
+def _comment(lines: list[str]) -> str:
+    return "".join(f"// {line}\n" if line else "//\n" for line in lines)
+
+
+ROUTER_HEADER = [
+    "Zenoh router with roles: user/password authentication (user name = role name) and an",
+    "access-control list, default deny, that gives each role exactly its keys (deploy/README.md,",
+    "\"Roles\"). GENERATED by `python -m services.security.roles deploy/zenoh` from the ROLES table",
+    "in services/security/roles.py: edit the table, not this file (a test compares the two).",
+    "Mount the users file (one user:password a line) read-only at the dictionary_file path; tests",
+    "use deploy/zenoh/test-credentials.txt. Passwords travel in the clear over plain tcp: combine",
+    "with TLS (router-tls.json5) off a single host. `agv up --secure` runs the same table on loopback.",
+]
+
+
+def router_json5(ns: str = DEFAULT_NS, listen: str = DEPLOY_LISTEN, dictionary_file: str = DEPLOY_CREDENTIALS,
+                 header: list[str] | None = None) -> str:
+    return _comment(ROUTER_HEADER if header is None else header) + _fmt(router_config(ns, listen, dictionary_file)) + "\n"
+
+
+def client_json5(role: str, connect: str = DEPLOY_CONNECT, password: str = PLACEHOLDER_PASSWORD,
+                 timeout_ms: int = -1, header: list[str] | None = None) -> str:
+    if header is None:
+        header = [f"A service that logs in to router-roles.json5 as the role {role!r} ({ROLES[role].does}).",
+                  "GENERATED from services/security/roles.py. Set the password to this role's line of the",
+                  "router's users file (the endpoint is the compose service name).",
+                  f"Use: agv ... --zenoh-config deploy/zenoh/client-{role}.json5"]
+    return _comment(header) + _fmt(client_config(role, connect, password, timeout_ms)) + "\n"
+
+
+# ---------------------------------------------------------------------------- credentials
+
+TEST_PASSWORDS = {name: f"tests-only-{name}" for name in ROLES}
+# no colon in these lines: zenoh reads every line that holds one as a user and a password
+TEST_CREDENTIALS_HEADER = ("# FOR TESTS ONLY. Never use these passwords outside the test suite (they are public).\n"
+                           "# One user a line, a colon, then the password; the user names are the role names of\n"
+                           "# router-roles.json5.\n")
+
+
+def credentials_text(passwords: dict[str, str], header: str = "") -> str:
+    """A zenoh usrpwd dictionary file: one ``user:password`` a line."""
+    for user, pw in passwords.items():
+        if ":" in user or "\n" in user + pw or not pw:
+            raise ValueError(f"user {user!r}: a user name holds no ':' and a password is one non-empty line")
+    return header + "".join(f"{u}:{p}\n" for u, p in passwords.items())
+
+
+def throwaway_passwords() -> dict[str, str]:
+    """A fresh random password for every role (``agv up --secure``)."""
+    return {name: secrets.token_urlsafe(24) for name in ROLES}
+
+
+def deploy_files() -> dict[str, str]:
+    """File name -> text of every file this module ships in deploy/zenoh/."""
+    files = {"router-roles.json5": router_json5(),
+             "test-credentials.txt": credentials_text(TEST_PASSWORDS, TEST_CREDENTIALS_HEADER)}
+    files.update({f"client-{role}.json5": client_json5(role) for role in ROLES})
+    return files
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 1:
+        print("usage: python -m services.security.roles DIR   (writes router-roles.json5, client-<role>.json5, "
+              "test-credentials.txt)", file=sys.stderr)
+        return 2
+    out = Path(argv[0])
+    if not out.is_dir():
+        print(f"error: {out}: not a folder", file=sys.stderr)
+        return 2
+    for name, text in deploy_files().items():
+        (out / name).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
