@@ -12,7 +12,14 @@ import typer
 
 from services.cliutil import fail
 from services.local_controller.core import CONTROLLERS
-from services.trainer.recipe import CURRICULA, LOCAL_ALGOS, RECIPE, SENSOR_MODES, UTD_BY_ALGO, LocalTrainConfig
+from services.trainer.recipe import (
+    CURRICULA,
+    LOCAL_ALGOS,
+    RECIPE,
+    SENSOR_MODES,
+    UTD_BY_ALGO,
+    LocalTrainConfig,
+)
 
 # `agv train local`'s defaults come from services/trainer/recipe.py (the ablation's recipe: README,
 # MODEL_CARD_oddpg_nobc.md), so `agv train local --algo oddpg|ddpg --seed S` is that run; an option
