@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 import sys
+from collections.abc import Callable, Iterable
 from contextlib import contextmanager
-from typing import Annotated, NoReturn
+from dataclasses import dataclass
+from typing import Annotated, Any, NoReturn
 
 import typer
 from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer >= 0.20 vendors click
@@ -20,6 +24,90 @@ ConfigOpt = Annotated[str | None, typer.Option("--zenoh-config", help="zenoh jso
 NsOpt = Annotated[str, typer.Option("--ns", help="key namespace")]
 RobotOpt = Annotated[str, typer.Option("--robot", help="robot name")]
 LogOpt = Annotated[str, typer.Option("--log-level", help="DEBUG, INFO, WARNING")]
+
+# The zenoh option block: the one definition of these options (flag, type, help, default) that every
+# command talking zenoh takes through @zenoh_block, in this order.
+ZENOH_BLOCK: dict[str, tuple[Any, Any]] = {
+    "ns": (NsOpt, DEFAULT_NS),
+    "robot": (RobotOpt, DEFAULT_ROBOT),
+    "connect": (ConnectOpt, None),
+    "listen": (ListenOpt, None),
+    "mode": (ModeOpt, "peer"),
+    "zenoh_config": (ConfigOpt, None),
+    "log_level": (LogOpt, "INFO"),
+}
+LOG_LEVELS = ("INFO", "WARNING")  # a command's --log-level default: INFO, or WARNING where it draws its own output
+
+
+@dataclass(frozen=True)
+class ZenohArgs:
+    """What a command's zenoh option block gave, as one object (options the command leaves out
+    keep the block's defaults)."""
+
+    ns: str = DEFAULT_NS
+    robot: str = DEFAULT_ROBOT
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str = "peer"
+    zenoh_config: str | None = None
+    log_level: str = "INFO"
+
+    def options(self, mode: str | None = None) -> ZenohOptions:
+        """The session options (loopback only, no multicast scouting: common.transport); a bad
+        --mode is one line and exit 2. ``mode`` overrides --mode (the router is always a router)."""
+        return zenoh_options(list(self.connect), list(self.listen), mode or self.mode, self.zenoh_config)
+
+    def keys(self, robot: str | None = None) -> Keys:
+        """The keys of --ns and --robot (or ``robot``); a bad name is one line and exit 2."""
+        return make_keys(self.ns, self.robot if robot is None else robot)
+
+    def setup_logging(self) -> None:
+        from common.node import setup_logging
+
+        setup_logging(self.log_level)
+
+
+def zenoh_block(*, without: Iterable[str] = (), log_level: str = "INFO") -> Callable[[Callable], Callable]:
+    """Give a command the zenoh option block (ZENOH_BLOCK) in place of its ``zenoh: ZenohArgs``
+    parameter, which then receives the values as one ZenohArgs. ``without`` names the options the
+    command has no use for (the router's --mode: it is always a router); ``log_level`` is the
+    --log-level default (one of LOG_LEVELS). The command's other parameters keep their order."""
+    without = frozenset(without)
+    if without - ZENOH_BLOCK.keys() or log_level not in LOG_LEVELS:
+        raise ValueError(f"zenoh_block: unknown options {sorted(without - ZENOH_BLOCK.keys())} "
+                         f"or log level {log_level!r}")
+    names = tuple(n for n in ZENOH_BLOCK if n not in without)
+
+    def wrap(func: Callable) -> Callable:
+        sig = inspect.signature(func, eval_str=True)
+        params = list(sig.parameters.values())
+        at = [i for i, p in enumerate(params) if p.name == "zenoh"]
+        if not at or params[at[0]].annotation is not ZenohArgs:
+            raise TypeError(f"{func.__name__}: @zenoh_block needs a parameter `zenoh: ZenohArgs`")
+        if clash := set(names) & {p.name for p in params}:
+            raise TypeError(f"{func.__name__}: {sorted(clash)} come from the zenoh option block")
+        kw_only = inspect.Parameter.KEYWORD_ONLY
+        block = [inspect.Parameter(n, kw_only, annotation=ZENOH_BLOCK[n][0],
+                                   default=log_level if n == "log_level" else ZENOH_BLOCK[n][1]) for n in names]
+        new = [p.replace(kind=kw_only) for p in params[:at[0]]] + block + \
+              [p.replace(kind=kw_only) for p in params[at[0] + 1:]]
+
+        @functools.wraps(func)
+        def command(**kw: Any) -> Any:
+            given = {n: kw.pop(n) for n in names}
+            for n in ("connect", "listen"):
+                if n in given:
+                    given[n] = tuple(given[n] or ())
+            return func(**kw, zenoh=ZenohArgs(**given))
+
+        command.__signature__ = sig.replace(parameters=new)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in new}
+        if sig.return_annotation is not inspect.Signature.empty:
+            command.__annotations__["return"] = sig.return_annotation
+        command.zenoh_block = names  # type: ignore[attr-defined]  # which options it takes (tests read it)
+        return command
+
+    return wrap
 
 
 class OneLineErrors(TyperGroup):

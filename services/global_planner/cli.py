@@ -12,18 +12,7 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    LogOpt,
-    ModeOpt,
-    NsOpt,
-    RobotOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 
 AlgoOpt = Annotated[str, typer.Option("--algo", help="planner name from the registry (services/global_planner/core.py "
                                                     "REGISTRY: sac, sac-policy, descent, sac-paper, astar, ...; "
@@ -55,6 +44,7 @@ def make_or_fail(algo: str, weights: str | None, cfg):
 
 def register(app: typer.Typer) -> None:
     @app.command("planner")
+    @zenoh_block()
     def planner(
         algo: AlgoOpt = "sac",
         weights: WeightsOpt = None,
@@ -64,24 +54,17 @@ def register(app: typer.Typer) -> None:
         obstacle_radius: Annotated[float, typer.Option(help="metres blocked around each reported point")] = 0.15,
         robot_radius: Annotated[float, typer.Option()] = 0.2,
         margin: Annotated[float, typer.Option(help="inflation beyond the robot radius")] = 0.15,
-        ns: NsOpt = "agv",
-        robot: RobotOpt = "r0",
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = "peer",
-        zenoh_config: ConfigOpt = None,
-        log_level: LogOpt = "INFO",
+        zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """Global planner service: map + goal + odom + replan in, waypoints + nav_status out."""
-        from common.node import setup_logging
         from services.global_planner.core import GlobalPlannerCore
         from services.global_planner.node import PlannerNode
 
-        setup_logging(log_level)
+        zenoh.setup_logging()
         cfg = planner_config(tries, no_fallback, obstacle_ttl=obstacle_ttl, obstacle_radius=obstacle_radius,
                               robot_radius=robot_radius, margin=margin)
         core = GlobalPlannerCore(make_or_fail(algo, weights, cfg), cfg)
-        opts, keys = zenoh_options(connect, listen, mode, zenoh_config), make_keys(ns, robot)
+        opts, keys = zenoh.options(), zenoh.keys()
         try:
             node = PlannerNode(core, opts, keys)
         except Exception as e:  # zenoh could not open (port in use, bad config)

@@ -6,23 +6,13 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    LogOpt,
-    ModeOpt,
-    NsOpt,
-    RobotOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 from services.local_controller.core import CONTROLLERS
 
 
 def register(app: typer.Typer) -> None:
     @app.command("controller")
+    @zenoh_block()
     def controller(
         algo: Annotated[str, typer.Option(help=" | ".join(CONTROLLERS))] = "oddpg",
         weights: Annotated[str | None, typer.Option(help="safetensors file (default: the shipped weights)")] = None,
@@ -33,23 +23,20 @@ def register(app: typer.Typer) -> None:
         no_progress_s: Annotated[float, typer.Option(help="blocked after this long without progress (s)")] = 10.0,
         scan_timeout: Annotated[float, typer.Option(help="zero command after this long without a scan (s)")] = 0.5,
         lockstep: Annotated[bool, typer.Option("--lockstep", help="hold scans while there is no path (with agv sim --clock lockstep)")] = False,
-        ns: NsOpt = "agv", robot: RobotOpt = "r0",
-        connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer",
-        zenoh_config: ConfigOpt = None, log_level: LogOpt = "INFO",
+        zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """Run the local controller: laser_scan + odom + waypoints -> cmd_vel, nav_status, replan."""
         if algo not in CONTROLLERS:
             fail(f"--algo must be one of {', '.join(CONTROLLERS)}, got {algo!r}")
         if min(safety_min, d_wp, d_goal, no_progress_s, scan_timeout) <= 0:
             fail("--safety-min, --d-wp, --d-goal, --no-progress-s and --scan-timeout must be positive")
-        opts = zenoh_options(connect, listen, mode, zenoh_config)
-        keys = make_keys(ns, robot)
-        from common.node import setup_logging
+        opts = zenoh.options()
+        keys = zenoh.keys()
         from services.local_controller.core import make_controller
         from services.local_controller.follower import FollowerConfig
         from services.local_controller.node import ControllerNode, ControllerNodeConfig
 
-        setup_logging(log_level)
+        zenoh.setup_logging()
         from services.cliutil import weights_mismatch
 
         if msg := weights_mismatch(weights, "controller", algo):

@@ -14,19 +14,7 @@ from typing import Annotated
 
 import typer
 
-from common.keys import DEFAULT_NS
-from common.node import setup_logging
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    LogOpt,
-    ModeOpt,
-    NsOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 
 AllowPartialOpt = Annotated[bool, typer.Option("--allow-partial", help="exit 0 even when chunks of a corrupted "
                                                                      "recording had to be skipped")]
@@ -45,13 +33,12 @@ def _partial_exit(report, allow_partial: bool) -> None:
         raise typer.Exit(1)
 
 
+@zenoh_block(without=("robot",), log_level="WARNING")
 def record(
     out: Annotated[str | None, typer.Option("--out", "-o", help="MCAP file (default recording-<time>.mcap)")] = None,
     keys_expr: Annotated[str | None, typer.Option("--keys", help="key expression to record (default '<ns>/**')")] = None,
     duration: Annotated[float, typer.Option(help="stop after this many seconds (0 = until Ctrl-C)")] = 0.0,
-    ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
-    log_level: LogOpt = "WARNING",
+    zenoh: ZenohArgs = ZenohArgs(),
     recover: Annotated[tuple[str, str] | None, typer.Option(
         "--recover", metavar="IN OUT", help="write what can be read of a torn or corrupted recording IN "
                                             "to OUT as a finished file, and exit")] = None,
@@ -64,11 +51,11 @@ def record(
         return
     from services.recorder.node import RecorderNode
 
-    setup_logging(log_level)
-    keys = make_keys(ns)
+    zenoh.setup_logging()
+    keys = zenoh.keys()
     pattern = keys_expr or keys.everything
     out = out or time.strftime("recording-%Y%m%d-%H%M%S.mcap")
-    opts = zenoh_options(connect, listen, mode, zenoh_config)
+    opts = zenoh.options()
     try:
         node = RecorderNode(out, pattern, opts, keys)
     except OSError as e:
@@ -106,22 +93,21 @@ def _recover(src: str, dst: str, allow_partial: bool) -> None:
     _partial_exit(report, allow_partial)
 
 
+@zenoh_block(without=("robot",), log_level="WARNING")
 def replay(
     path: Annotated[str, typer.Argument(help="an MCAP file written by `agv record`")],
     rate: Annotated[float, typer.Option(help="speed factor (2.0 = twice as fast)")] = 1.0,
     keys_expr: Annotated[list[str] | None, typer.Option("--keys", help="only keys matching these expressions")] = None,
     loop: Annotated[bool, typer.Option("--loop", help="start over at the end, until Ctrl-C")] = False,
     wait: Annotated[float, typer.Option(help="seconds to wait for subscribers before starting")] = 2.0,
-    ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
-    log_level: LogOpt = "WARNING",
+    zenoh: ZenohArgs = ZenohArgs(),
     allow_partial: AllowPartialOpt = False,
 ) -> None:
     """Republish a recording on its original keys with its original timing (scaled by --rate)."""
     from services.recorder.core import RecordingError, read_recording_report
     from services.recorder.node import ReplayNode
 
-    setup_logging(log_level)
+    zenoh.setup_logging()
     if not (rate > 0 and rate < float("inf")):
         fail(f"--rate must be a positive number, not {rate}")
     try:
@@ -132,7 +118,7 @@ def replay(
     if not records:
         fail(f"{path}: no messages" + (f" on {', '.join(keys_expr)}" if keys_expr else ""))
     span = (records[-1].log_time_ns - records[0].log_time_ns) / 1e9
-    node = ReplayNode(records, zenoh_options(connect, listen, mode, zenoh_config), make_keys(ns))
+    node = ReplayNode(records, zenoh.options(), zenoh.keys())
     try:
         node.wait_for_subscribers(wait)
         print(f"replaying {len(records)} messages ({span:.1f} s recorded) at rate {rate}",

@@ -6,24 +6,12 @@ from typing import Annotated
 
 import typer
 
-from common.keys import DEFAULT_NS, DEFAULT_ROBOT
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    LogOpt,
-    ModeOpt,
-    NsOpt,
-    RobotOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 
 
+@zenoh_block()
 def sim(
     world: Annotated[str, typer.Option("--world", "-w", help="shipped world name, a TOML path, or gen:FAMILY[:seed=N][:key=value...]")] = "arena",
-    robot: RobotOpt = DEFAULT_ROBOT,
     robots: Annotated[str | None, typer.Option("--robots", help="several robots in one world: r0,r1,...")] = None,
     clock: Annotated[str, typer.Option("--clock", help="realtime or lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option("--rtf", help="real-time factor (realtime clock)")] = 1.0,
@@ -41,21 +29,18 @@ def sim(
                              "with odometry noise the true pose goes out on {ns}/{robot}/ground_truth")] = 0.0,
     list_worlds: Annotated[bool, typer.Option("--list-worlds", help="print the shipped worlds and exit")] = False,
     snapshot: Annotated[str | None, typer.Option("--snapshot", help="write a top view of the world to this PNG and exit")] = None,
-    ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
-    log_level: LogOpt = "INFO",
+    zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Simulate a world in pybullet: odom, laser_scan, map, cmd_vel and sim/reset over zenoh."""
-    from common.node import setup_logging
     from services.sim import world as worlds
 
     if list_worlds:
         for name in worlds.list_worlds():
             print(name)
         return
-    names = [r.strip() for r in robots.split(",")] if robots else [robot]
+    names = [r.strip() for r in robots.split(",")] if robots else [zenoh.robot]
     for r in names:
-        make_keys(ns, r)
+        zenoh.keys(r)
     if len(set(names)) != len(names):
         fail(f"--robots has a name twice: {robots}")
     if not 0.0 <= dropout <= 1.0 or noise < 0 or not 0.0 <= bias <= 1.0:
@@ -83,10 +68,10 @@ def sim(
         odom_noise = OdomNoiseConfig(velocity_error=odom_vel_error, heading_drift=odom_drift)
     except ValueError as e:
         fail(str(e))
-    opts = zenoh_options(connect, listen, mode, zenoh_config)
-    setup_logging(log_level)
+    opts = zenoh.options()
+    zenoh.setup_logging()
     try:
-        node = SimNode(w, names, cfg, opts, ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar,
+        node = SimNode(w, names, cfg, opts, zenoh.ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar,
                                                                   range_bias=bias),
                        odom_noise=odom_noise)
     except ValueError as e:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import threading
@@ -11,19 +12,8 @@ from typing import Annotated
 
 import typer
 
-from common.keys import DEFAULT_NS, DEFAULT_ROBOT
 from common.node import setup_logging
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    ModeOpt,
-    NsOpt,
-    RobotOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 from services.local_controller.core import CONTROLLERS
 
 CONTROLLER_CHOICES = tuple(CONTROLLERS)  # the controller registry's names
@@ -47,16 +37,16 @@ def _check_algos(planner: str, controller: str, direct: bool = False) -> None:
         fail(f"--controller must be one of {', '.join(CONTROLLER_CHOICES)}, not {controller!r}")
 
 
-def _zenoh_args(connect: list[str] | None, listen: list[str] | None, mode: str, zenoh_config: str | None) -> list[str]:
+def _zenoh_args(zenoh: ZenohArgs) -> list[str]:
     args: list[str] = []
-    for c in connect or []:
+    for c in zenoh.connect:
         args += ["--connect", c]
-    for endpoint in listen or []:
+    for endpoint in zenoh.listen:
         args += ["--listen", endpoint]
-    if zenoh_config:
-        args += ["--zenoh-config", zenoh_config]
-    if mode != "peer":
-        args += ["--mode", mode]
+    if zenoh.zenoh_config:
+        args += ["--zenoh-config", zenoh.zenoh_config]
+    if zenoh.mode != "peer":
+        args += ["--mode", zenoh.mode]
     return args
 
 
@@ -79,6 +69,7 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, 
     return specs
 
 
+@zenoh_block(without=("log_level",))
 def up(
     world: Annotated[str, typer.Option(help="world name or TOML path")] = "arena_dynamic",
     planner: Annotated[str, typer.Option(help=PLANNER_HELP)] = "sac",
@@ -87,8 +78,7 @@ def up(
     clock: Annotated[str, typer.Option(help="realtime | lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option(help="real-time factor (realtime clock)")] = 1.0,
     stats: Annotated[bool, typer.Option("--stats", help="each service logs its per-key counters every 10 s")] = False,
-    robot: RobotOpt = DEFAULT_ROBOT, ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
+    zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Start sim, planner and controller as supervised processes (a crashed one is restarted)."""
     setup_logging()
@@ -98,15 +88,15 @@ def up(
 
     _check_algos(planner, controller)
     _check_world(world)
-    make_keys(ns, robot)
-    zenoh_options(connect, listen, mode, zenoh_config)
-    explicit = bool(connect or listen or zenoh_config)
+    zenoh.keys()
+    zenoh.options()
+    explicit = bool(zenoh.connect or zenoh.listen or zenoh.zenoh_config)
     router = None if explicit else rendezvous_endpoint()
     if router is not None and _endpoint_in_use(router):
         logging.getLogger("agv.up").info("a router or peer already listens at %s: joining it", router)
-        router, connect = None, [rendezvous_endpoint()]
-    specs = stack_specs(world, planner, controller, ns, robot, seed, clock, rtf,
-                        _zenoh_args(connect, listen, mode, zenoh_config), router)
+        router, zenoh = None, dataclasses.replace(zenoh, connect=(rendezvous_endpoint(),))
+    specs = stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock, rtf,
+                        _zenoh_args(zenoh), router)
     # 1 when the supervisor gave a service up (it said why in one line): docker or systemd sees it
     raise typer.Exit(Supervisor(specs).run())
 
@@ -144,13 +134,13 @@ def _check_world(world: str) -> None:
         fail(str(e))
 
 
+@zenoh_block(without=("log_level",))
 def goal(
     x: Annotated[float, typer.Argument(help="goal x (m); negative values work as they are: agv goal -2 1.5")],
     y: Annotated[float, typer.Argument(help="goal y (m)")],
     wait: Annotated[bool, typer.Option("--wait", help="follow nav_status until reached or failed")] = False,
     timeout: Annotated[float, typer.Option(help="give up after this many seconds with --wait")] = 120.0,
-    robot: RobotOpt = DEFAULT_ROBOT, ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
+    zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Send a Goal; with --wait, show a live progress line and exit 0 reached, 1 failed."""
     setup_logging("WARNING")
@@ -159,9 +149,9 @@ def goal(
     from common import messages as m
     from common.transport import Publisher, QoS, Subscriber, open_session
 
-    keys = make_keys(ns, robot)
+    keys = zenoh.keys()
     try:
-        session = open_session(zenoh_options(connect, listen, mode, zenoh_config))
+        session = open_session(zenoh.options())
     except typer.Exit:
         raise
     except Exception as e:

@@ -15,15 +15,15 @@ from rich.table import Table
 
 from common import codec
 from common import messages as m
-from common.keys import DEFAULT_NS, message_for_key, parse_alive, parse_robot_alive
+from common.keys import message_for_key, parse_alive, parse_robot_alive
 from common.node import setup_logging
 from common.transport import QoS, Subscriber, open_session
-from services.cliutil import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, NsOpt, fail, make_keys, zenoh_options
+from services.cliutil import ZenohArgs, fail, zenoh_block
 
 
-def _open(connect, listen, mode, zenoh_config):
+def _open(zenoh: ZenohArgs, mode: str | None = None):
     try:
-        return open_session(zenoh_options(connect, listen, mode, zenoh_config))
+        return open_session(zenoh.options(mode))
     except typer.Exit:
         raise
     except ValueError as e:
@@ -65,17 +65,18 @@ def live_nodes(session, keys) -> list[tuple[str, str, tuple[str, ...]]]:
     return [(svc, nid, tuple(sorted(served.get((svc, nid), ())))) for svc, nid in sorted(set(nodes))]
 
 
+@zenoh_block(without=("robot", "log_level"))
 def topics(
     duration: Annotated[float, typer.Option(help="seconds to listen")] = 2.0,
-    ns: NsOpt = DEFAULT_NS,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
+    zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """List live nodes (and the robot each serves) and the keys: those seen during a short listen with
     their rates, latched ones (map, waypoints, policy) by a query, and quiet ones of the live nodes."""
     if not duration > 0:
         fail(f"--duration must be a positive number of seconds, not {duration}")
-    keys = make_keys(ns)
-    session = _open(connect, listen, mode, zenoh_config)
+    keys = zenoh.keys()
+    ns = zenoh.ns
+    session = _open(zenoh)
     counts: dict[str, int] = defaultdict(int)
     sizes: dict[str, int] = defaultdict(int)
     latched: dict[str, int] = {}
@@ -141,6 +142,7 @@ def topics(
     console.print(t)
 
 
+@zenoh_block(without=("ns", "robot", "log_level"))
 def echo(
     key: Annotated[str, typer.Argument(help="key expression, e.g. agv/r0/odom")],
     count: Annotated[int, typer.Option("--count", "-n", help="stop after N messages (0 = forever)")] = 0,
@@ -148,11 +150,11 @@ def echo(
     full: Annotated[bool, typer.Option("--full", help="print whole arrays")] = False,
     hint_after: Annotated[float, typer.Option(help="seconds of silence before a hint on stderr (no publisher "
                                                    "seen, and the live keys close to KEY; 0 = none)")] = 2.0,
-    connect: ConnectOpt = None, listen: ListenOpt = None, mode: ModeOpt = "peer", zenoh_config: ConfigOpt = None,
+    zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Decode and print the messages on KEY, one JSON object per line (like ros2 topic echo)."""
     setup_logging("WARNING")
-    session = _open(connect, listen, mode, zenoh_config)
+    session = _open(zenoh)
     expected = message_for_key(key) if "*" not in key else None
     done = threading.Event()
     n = [0]
@@ -237,12 +239,11 @@ def _latched_keys(session) -> dict[str, int]:
     return out
 
 
-def router(
-    listen: ListenOpt = None, zenoh_config: ConfigOpt = None, connect: ConnectOpt = None,
-) -> None:
+@zenoh_block(without=("ns", "robot", "mode", "log_level"))
+def router(zenoh: ZenohArgs = ZenohArgs()) -> None:
     """Run a zenoh router (a Python session in router mode) at the rendezvous endpoint."""
     setup_logging()
-    session = _open(connect, listen, "router", zenoh_config)
+    session = _open(zenoh, "router")
     print(f"router {session.zid()} up", file=sys.stderr, flush=True)
     stop = threading.Event()
     import signal

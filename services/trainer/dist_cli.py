@@ -15,17 +15,7 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import (
-    ConfigOpt,
-    ConnectOpt,
-    ListenOpt,
-    LogOpt,
-    ModeOpt,
-    NsOpt,
-    fail,
-    make_keys,
-    zenoh_options,
-)
+from services.cliutil import ZenohArgs, fail, zenoh_block
 
 ALGOS = ("oddpg", "ddpg", "dqn")
 AlgoOpt = Annotated[str, typer.Option(help="oddpg, ddpg or dqn")]
@@ -54,6 +44,7 @@ def _check_world(world: str) -> None:
 
 def register(app: typer.Typer) -> None:
     @app.command("trainer")
+    @zenoh_block(without=("robot",))
     def trainer(
         algo: AlgoOpt = "oddpg",
         out: Annotated[Path, typer.Option(help="run folder: log.jsonl and the checkpoint")] = Path("runs/trainer"),
@@ -74,12 +65,7 @@ def register(app: typer.Typer) -> None:
                                                          "cores the actors leave free)")] = 1,
         world: Annotated[str, typer.Option(help="the actors' world (for the observation / action sizes)")] = "open8x8",
         seed: Annotated[int, typer.Option()] = 0,
-        ns: NsOpt = "agv",
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = "peer",
-        zenoh_config: ConfigOpt = None,
-        log_level: LogOpt = "INFO",
+        zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """The central replay + learner: experience in from every actor, PolicyWeights out; Ctrl-C checkpoints."""
         kw = _algo_kw(algo, hidden)
@@ -88,19 +74,18 @@ def register(app: typer.Typer) -> None:
         if checkpoint_every < 0 or max_updates < 0 or max_owed < 0 or torch_threads < 0 or log_every <= 0:
             fail("--checkpoint-every, --max-updates, --max-owed and --torch-threads must be >= 0, --log-every > 0")
         _check_world(world)
-        opts = zenoh_options(connect, listen, mode, zenoh_config)
-        keys = make_keys(ns)
+        opts = zenoh.options()
+        keys = zenoh.keys()
         from services.trainer.service import TrainerConfig, check_out
 
         try:
             resume_from = check_out(out, resume)
         except ValueError as e:
             fail(str(e))
-        from common.node import setup_logging
         from services.trainer.node import TrainerNode
         from services.trainer.service import TrainerCore, env_spaces
 
-        setup_logging(log_level)
+        zenoh.setup_logging()
         cfg = TrainerConfig(algo=algo, seed=seed, utd=utd, batch_size=batch_size, warmup=warmup,
                             buffer_size=buffer_size, publish_every=publish_every, checkpoint_every=checkpoint_every,
                             max_updates=max_updates, max_owed=max_owed, log_every=log_every,
@@ -124,6 +109,7 @@ def register(app: typer.Typer) -> None:
             node.close()
 
     @app.command("actor")
+    @zenoh_block(without=("robot",))
     def actor(
         algo: AlgoOpt = "oddpg",
         n: Annotated[int, typer.Option("--n", help="actor processes")] = 1,
@@ -144,12 +130,7 @@ def register(app: typer.Typer) -> None:
                                                          "unacknowledged batches are sent again")] = 5.0,
         drain_timeout: Annotated[float, typer.Option(help="seconds to wait at exit for the last "
                                                           "acknowledgements")] = 10.0,
-        ns: NsOpt = "agv",
-        connect: ConnectOpt = None,
-        listen: ListenOpt = None,
-        mode: ModeOpt = "peer",
-        zenoh_config: ConfigOpt = None,
-        log_level: LogOpt = "INFO",
+        zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """N actor processes (env + policy) streaming experience to `agv trainer`; Ctrl-C stops them all."""
         kw = _algo_kw(algo, hidden)
@@ -160,8 +141,8 @@ def register(app: typer.Typer) -> None:
         if not (1 <= outbox <= 100_000) or not (0 < resend_after < 1e6) or not (0 <= drain_timeout < 1e6):
             fail("--outbox must be 1..100000, --resend-after positive, --drain-timeout >= 0")
         _check_world(world)
-        opts = zenoh_options(connect, listen, mode, zenoh_config)
-        keys = make_keys(ns)
+        opts = zenoh.options()
+        keys = zenoh.keys()
         from common.keys import check_chunk
 
         names = [f"{prefix}{i}" for i in range(n)]
@@ -170,7 +151,7 @@ def register(app: typer.Typer) -> None:
                 check_chunk(name, "actor name")
         except ValueError as e:
             fail(str(e))
-        if listen and n > 1:
+        if zenoh.listen and n > 1:
             fail("--listen with --n > 1 would bind one endpoint in every actor process; use --connect")
         from services.trainer.node import ActorNodeConfig
 
@@ -179,7 +160,7 @@ def register(app: typer.Typer) -> None:
                                 steps_per_version=steps_per_version, outbox=outbox, resend_after=resend_after,
                                 drain_timeout=drain_timeout, algo_kw=kw)
                 for i, name in enumerate(names)]
-        raise typer.Exit(_run_actors(cfgs, opts, keys, log_level))
+        raise typer.Exit(_run_actors(cfgs, opts, keys, zenoh.log_level))
 
 
 def _run_actors(cfgs, opts, keys, log_level: str) -> int:
