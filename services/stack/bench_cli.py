@@ -9,6 +9,7 @@ every episode) and DIR/bench_nav.png (success per family, grouped by method; war
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -43,6 +44,9 @@ def nav_cmd(
                                                         "default)")] = None,
     jobs: Annotated[int, typer.Option(help="worker processes (spawned, one thread each); 1 = this process")] = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default runs/bench_nav-<time>)")] = None,
+    controller_weights: Annotated[str | None, typer.Option(
+        help="weights file for every method's learned controller (default: the shipped ones; pid and dwa "
+             "take none)")] = None,
 ) -> None:
     """Run the generated benchmark: success, collision, timeout, SPL, pid / override share and plan
     stages per family, per difficulty and per method, lidar noise on (0.01 m, 1% dropouts)."""
@@ -55,6 +59,10 @@ def nav_cmd(
         method_list = nav.parse_methods(methods, planner_choices() + (DIRECT,), tuple(CONTROLLERS))
     except ValueError as e:
         fail(str(e))
+    if controller_weights is not None:
+        if not Path(controller_weights).is_file():
+            fail(f"--controller-weights {controller_weights}: no such file")
+        method_list = [dataclasses.replace(x, controller_weights=controller_weights) for x in method_list]
     fams = [f.strip() for f in families.split(",") if f.strip()]
     bad = [f for f in fams if f not in nav.FAMILIES]
     if bad or not fams:
@@ -102,7 +110,7 @@ def nav_cmd(
     agg = nav.aggregate(records, suite, method_list)
     doc = {"benchmark": "nav", "version": 1,
            "config": {"methods": [x.name for x in method_list], "families": list(suite.families), "quick": quick,
-                      "worlds_per_cell": k, "episodes_per_world": m, "jobs": jobs,
+                      "controller_weights": controller_weights, "worlds_per_cell": k, "episodes_per_world": m, "jobs": jobs,
                       "lidar_noise": {"sigma": nav.LIDAR_NOISE_STD, "dropout": nav.LIDAR_DROPOUT},
                       "odom_noise": None if noise is None else {"velocity_error": noise.velocity_error,
                                                                 "drift_deg_s": noise.drift_deg_s},
@@ -130,7 +138,7 @@ def _preflight(methods) -> None:
     for x in methods:
         try:
             make_stack_planner(x.planner)
-            make_controller(x.controller)
+            make_controller(x.controller, x.controller_weights)
         except ValueError as e:
             fail(f"--methods {x.name}: {e}")
 

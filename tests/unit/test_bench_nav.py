@@ -173,6 +173,9 @@ def test_a_bad_method_is_one_line_rc_2():
     (["--families", "garage"], ["unknown family 'garage'"]),
     (["--odom-noise", "2%"], ["--odom-noise"]),
     (["--worlds-per-cell", "0"], ["--worlds-per-cell"]),
+    (["--controller-weights", "/nonexistent.safetensors"], ["--controller-weights", "no such file"]),
+    (["--methods", "astar+oddpg", "--controller-weights", "services/local_controller/weights/dqn.safetensors"],
+     ["--methods astar+oddpg"]),
 ])
 def test_bad_options_exit_2_with_one_line(args, words):
     from typer.testing import CliRunner
@@ -193,3 +196,20 @@ def test_a_worker_payload_runs_the_same_task():
     t = suite.tasks[0]
     d = json.loads(nav.payload(t, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5)))
     assert nav.Task.from_json(d["task"]) == t and d["method"] == "astar+pid" and d["odom_noise"] == [0.02, 0.5]
+    assert d["controller_weights"] is None
+
+
+def test_controller_weights_reach_the_stack():
+    """--controller-weights: the method's learned controller loads that file, in a worker too."""
+    import dataclasses
+
+    suite = nav.build_suite(["office"], worlds_per_cell=1, episodes_per_world=1)
+    shipped = "services/local_controller/weights/oddpg.safetensors"
+    m = dataclasses.replace(nav.Method("astar", "oddpg"), controller_weights=shipped)
+    assert m.name == "astar+oddpg"  # the tables' row names stay the method's
+    d = json.loads(nav.payload(suite.tasks[0], m, None))
+    assert d["controller_weights"] == shipped
+    nav.make_stack(suite.tasks[0].world, m).close()
+    other = dataclasses.replace(m, controller_weights="services/local_controller/weights/dqn.safetensors")
+    with pytest.raises(ValueError):  # the file is the one loaded: another algorithm's is refused
+        nav.make_stack(suite.tasks[0].world, other)

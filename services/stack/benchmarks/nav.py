@@ -282,6 +282,7 @@ def fingerprint(suite: Suite) -> str:
 class Method:
     planner: str
     controller: str
+    controller_weights: str | None = None  # a learned controller's file (None: the shipped one); pid / dwa take none
 
     @property
     def name(self) -> str:
@@ -353,7 +354,7 @@ def make_stack(world: str, method: Method, odom_noise: OdomNoise | None = None):
     from services.sim.core import OdomNoiseConfig
     from services.stack.core import NavStack
 
-    stack = NavStack(world, method.planner, method.controller)
+    stack = NavStack(world, method.planner, method.controller, controller_weights=method.controller_weights)
     core = stack.core
     # both are read by SimCore on every reset / scan / step (NavStack resets the sim per episode,
     # which seeds the lidar's and the odometry's streams from the episode's seed)
@@ -405,12 +406,13 @@ def work(payload: str) -> str:
     """A worker's entry point: JSON text in ({"task", "method", "odom_noise"}), JSON text out."""
     d = json.loads(payload)
     noise = OdomNoise(*d["odom_noise"]) if d.get("odom_noise") else None
-    recs = run_task(Task.from_json(d["task"]), parse_method(d["method"]), noise)
+    method = dataclasses.replace(parse_method(d["method"]), controller_weights=d.get("controller_weights"))
+    recs = run_task(Task.from_json(d["task"]), method, noise)
     return json.dumps(recs)
 
 
 def payload(task: Task, method: Method, odom_noise: OdomNoise | None) -> str:
-    return json.dumps({"task": task.to_json(), "method": method.name,
+    return json.dumps({"task": task.to_json(), "method": method.name, "controller_weights": method.controller_weights,
                        "odom_noise": None if odom_noise is None else [odom_noise.velocity_error,
                                                                       odom_noise.drift_deg_s]})
 
