@@ -1,5 +1,8 @@
 """The only place key expressions are built (DESIGN.md section 2).
 
+The ROS 2 bridge's keys and liveliness tokens follow rmw_zenoh's format, not ours: they are built in
+common/rmw_zenoh.py, which this module re-exports as ``keys.ros2``.
+
 ``Keys(ns, robot)`` gives every key of one robot; ``message_for_key`` tells which message type a
 concrete key carries, so tools like ``agv echo`` and the codec agree on what a key may hold.
 """
@@ -10,6 +13,7 @@ import re
 from dataclasses import dataclass
 
 from common import messages as m
+from common import rmw_zenoh as ros2  # noqa: F401  # the ROS 2 side's keys (rmw_zenoh's format), built there
 
 DEFAULT_NS = "agv"
 DEFAULT_ROBOT = "r0"
