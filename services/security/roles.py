@@ -206,10 +206,10 @@ def client_json5(role: str, connect: str = DEPLOY_CONNECT, password: str = PLACE
 # ---------------------------------------------------------------------------- credentials
 
 TEST_PASSWORDS = {name: f"tests-only-{name}" for name in ROLES}
-# no colon in these lines: zenoh reads every line that holds one as a user and a password
-TEST_CREDENTIALS_HEADER = ("# FOR TESTS ONLY. Never use these passwords outside the test suite (they are public).\n"
-                           "# One user a line, a colon, then the password; the user names are the role names of\n"
-                           "# router-roles.json5.\n")
+# zenoh's users file has no comments: every line is user:password, so the header is one line that
+# zenoh reads as a user no ACL subject matches (default deny: it may connect, and nothing passes)
+TEST_CREDENTIALS_HEADER = ("# FOR TESTS ONLY, never outside the test suite (these passwords are public); zenoh reads "
+                           "this line as a user that no role matches:denied-everything\n")
 
 
 def credentials_text(passwords: dict[str, str], header: str = "") -> str:

@@ -51,9 +51,13 @@ def _zenoh_args(zenoh: ZenohArgs) -> list[str]:
 
 
 def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, seed: int, clock: str,
-                rtf: float, zargs: list[str], embedded_router: str | None):
+                rtf: float, zargs: list[str], embedded_router: str | None,
+                role_args: dict[str, list[str]] | None = None):
+    """The router (when embedded) and the three services; ``role_args`` adds options to a service
+    by its role name (`agv up --secure`: each its own client config)."""
     from services.stack.supervisor import ServiceSpec, agv_argv
 
+    own = role_args or {}
     common = ["--ns", ns, *zargs]
     if embedded_router:
         common += ["--connect", embedded_router]
@@ -62,9 +66,11 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, 
         specs.append(ServiceSpec("router", agv_argv("router", "--listen", embedded_router)))
     specs += [
         ServiceSpec("sim", agv_argv("sim", "--world", world, "--robot", robot, "--clock", clock,
-                                    "--rtf", str(rtf), "--seed", str(seed), *common)),
-        ServiceSpec("planner", agv_argv("planner", "--algo", planner, "--robot", robot, *common)),
-        ServiceSpec("controller", agv_argv("controller", "--algo", controller, "--robot", robot, *common)),
+                                    "--rtf", str(rtf), "--seed", str(seed), *common, *own.get("sim", []))),
+        ServiceSpec("planner", agv_argv("planner", "--algo", planner, "--robot", robot, *common,
+                                        *own.get("planner", []))),
+        ServiceSpec("controller", agv_argv("controller", "--algo", controller, "--robot", robot, *common,
+                                           *own.get("controller", []))),
     ]
     return specs
 
@@ -78,6 +84,8 @@ def up(
     clock: Annotated[str, typer.Option(help="realtime | lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option(help="real-time factor (realtime clock)")] = 1.0,
     stats: Annotated[bool, typer.Option("--stats", help="each service logs its per-key counters every 10 s")] = False,
+    secure: Annotated[bool, typer.Option("--secure", help="roles on the bus: a loopback router with the roles ACL and "
+                                         "throwaway credentials; each service logs in as its role")] = False,
     zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Start sim, planner and controller as supervised processes (a crashed one is restarted)."""
@@ -91,6 +99,17 @@ def up(
     zenoh.keys()
     zenoh.options()
     explicit = bool(zenoh.connect or zenoh.listen or zenoh.zenoh_config)
+    if secure:
+        if explicit or zenoh.mode != "peer":
+            fail("--secure starts its own loopback router: leave out --connect, --listen, --mode and --zenoh-config")
+        from services.stack.secure import SecureStack
+
+        with SecureStack(zenoh.ns) as sec:
+            specs = [sec.router_spec(), *stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock,
+                                                      rtf, [], None, role_args=sec.role_args())]
+            sec.announce()
+            code = Supervisor(specs).run()
+        raise typer.Exit(code)
     router = None if explicit else rendezvous_endpoint()
     if router is not None and _endpoint_in_use(router):
         logging.getLogger("agv.up").info("a router or peer already listens at %s: joining it", router)
