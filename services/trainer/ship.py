@@ -34,7 +34,9 @@ SOURCES = {  # where each algorithm is implemented
 
 # `agv train local` options that are LocalTrainConfig fields (the rest of its fields have no flag)
 _LOOP_FLAGS = ("steps", "world", "max_minutes", "utd", "batch_size", "eval_every", "eval_episodes", "final_eval",
-               "goals", "starts", "time_penalty", "proximity_penalty", "init")
+               "goals", "starts", "time_penalty", "proximity_penalty", "init", "world_every", "sensors",
+               "lidar_noise_range", "lidar_dropout_range", "lidar_bias_range", "odom_noise", "curriculum",
+               "curriculum_steps", "eval_worlds", "goal_max_distance")
 
 
 def what_runs(algo: str, meta: dict[str, Any]) -> str:
@@ -67,7 +69,8 @@ def train_command(train: dict[str, Any], options: dict[str, Any], out: str) -> s
     if fixed:
         raise ValueError(f"{', '.join(fixed)} differ from the defaults and have no `agv train local` flag")
     for k in _LOOP_FLAGS:
-        if k in train and train[k] != getattr(loop, k):
+        # a range comes back from the JSON log as a list; the default is a tuple
+        if k in train and _plain(train[k]) != _plain(getattr(loop, k)):
             args += [f"--{k.replace('_', '-')}", _flag_value(train[k])]
     recipe = RECIPE.kwargs(algo)
     for k, v in options.items():
@@ -79,6 +82,10 @@ def train_command(train: dict[str, Any], options: dict[str, Any], out: str) -> s
             continue
         args += [f"--{k.replace('_', '-')}", _flag_value(v)]
     return shlex.join([*args, "--out", out])
+
+
+def _plain(v: Any) -> Any:
+    return tuple(v) if isinstance(v, list) else v
 
 
 def _flag_value(v: Any) -> str:
@@ -101,6 +108,14 @@ def _row(r: dict[str, Any]) -> str:
 
 
 def _episodes(train: dict[str, Any]) -> str:
+    from services.trainer.worlds import uses_schedule
+
+    if uses_schedule(str(train.get("world", ""))):
+        return (f"a new generated world every {train.get('world_every')} episodes (services/trainer/worlds.py), a random "
+                f"valid start and a reachable target at most {train.get('goal_max_distance')} m away per episode; "
+                f"sensors {train.get('sensors')}: lidar noise {train.get('lidar_noise_range')} m, dropouts "
+                f"{train.get('lidar_dropout_range')}, bias {train.get('lidar_bias_range')} m, odometry noise maxima "
+                f"{train.get('odom_noise')}; curriculum {train.get('curriculum')}")
     start = "start (0, 0, 0)" if train.get("starts", "origin") == "origin" else "a random reachable start"
     goal = ("a target with a clear straight line" if train.get("goals") == "line_of_sight"
             else "a random reachable target")

@@ -486,6 +486,9 @@ def test_ship_writes_a_command_that_reproduces_the_run(monkeypatch):
          {"bc_weight": 1.0, "q_margin": 0.0, "floor_start": 0.3, "twin_critic": True}),
         (LocalTrainConfig.for_algo("ddpg", seed=1, utd=0.5, batch_size=64), {"noise": "gaussian", "n_step": 1}),
         (LocalTrainConfig.for_algo("dqn", proximity_penalty=1.0), {"hidden": [64, 32]}),
+        (LocalTrainConfig.for_algo("oddpg", world="gen:mixed,open8x8", world_every=5, curriculum="open-to-narrow",
+                                   curriculum_steps=80_000, lidar_bias_range=(-0.01, 0.03), odom_noise=(0.02, 0.5),
+                                   sensors="fixed", eval_worlds=3, goal_max_distance=5.0), {}),
     ]
     for cfg, given in cases:
         opts = algo_options(cfg, **given)
