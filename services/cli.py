@@ -21,6 +21,7 @@ _SERVICE_CLIS = (
     "services.trainer.cli",
     "services.trainer.dist_cli",
     "services.recorder.cli",
+    "services.ros2.cli",
     "services.stack.cli",
     "services.stack.plan_cli",
     "services.stack.bench_cli",
