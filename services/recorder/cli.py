@@ -177,30 +177,60 @@ def _replay_progress(node, total: int, span: float, rate: float, loop: bool):
 
 def export(
     path: Annotated[str, typer.Argument(help="an MCAP file written by `agv record`")],
-    foxglove: Annotated[str, typer.Option("--foxglove", help="output MCAP with JSON + Foxglove schemas")],
+    out: Annotated[str | None, typer.Argument(help="with --ros2: the ROS 2 bag to write (one MCAP file)")] = None,
+    foxglove: Annotated[str | None, typer.Option("--foxglove", help="output MCAP with JSON + Foxglove schemas")] = None,
+    ros2: Annotated[bool, typer.Option("--ros2", help="write OUT as a ROS 2 bag: ros2msg schemas, CDR messages "
+                                                      "on /scan /odom /map /plan /tf (`ros2 bag play OUT`)")] = False,
+    robot: Annotated[str | None, typer.Option("--robot", help="with --ros2: the robot to export (needed when "
+                                                              "the recording has several)")] = None,
     allow_partial: AllowPartialOpt = False,
 ) -> None:
-    """Re-encode a recording for Foxglove (LaserScan, Grid, poses, transforms; the rest as JSON)."""
+    """Re-encode a recording: for Foxglove (--foxglove OUT: LaserScan, Grid, poses, transforms; the rest
+    as JSON), or as a ROS 2 bag (--ros2 IN OUT)."""
+    import os
+
     from rich.console import Console
     from rich.table import Table
 
     from services.recorder.core import RecordingError, export_records, read_recording_report
 
+    if ros2 and out is None:
+        fail("--ros2 needs the output file: agv export --ros2 IN.mcap OUT.mcap")
+    if out is not None and not ros2:
+        fail(f"{out}: a second file is the --ros2 output (for Foxglove: --foxglove OUT)")
+    if foxglove is None and not ros2:
+        fail("say what to write: --foxglove OUT.mcap or --ros2 IN.mcap OUT.mcap")
+    for dst in (d for d in (foxglove, out) if d is not None):
+        if os.path.abspath(dst) == os.path.abspath(path):
+            fail(f"{dst}: the output must be another file than the recording")
     try:
         records, report = read_recording_report(path)
     except RecordingError as e:
         fail(str(e))
     _warn(report)
-    try:
-        counts = export_records(records, foxglove)
-    except OSError as e:
-        fail(f"{foxglove}: cannot write: {e.strerror or e}")
-    t = Table(title=f"{foxglove} (open in Foxglove)")
-    t.add_column("topic")
-    t.add_column("messages", justify="right")
-    for topic, n in sorted(counts.items()):
-        t.add_row(topic, str(n))
-    Console(stderr=True).print(t)
+    outputs = []
+    if foxglove is not None:
+        try:
+            outputs.append((f"{foxglove} (open in Foxglove)", export_records(records, foxglove)))
+        except OSError as e:
+            fail(f"{foxglove}: cannot write: {e.strerror or e}")
+    if ros2:
+        # the CLI composes the recorder's reading with the bridge's conversions (services/ros2/export.py)
+        from services.ros2.export import ExportError, export_ros2
+
+        try:
+            outputs.append((f"{out} (ros2 bag play {out})", export_ros2(records, out, robot)))
+        except ExportError as e:
+            fail(f"{path}: {e}")
+        except OSError as e:
+            fail(f"{out}: cannot write: {e.strerror or e}")
+    for title, counts in outputs:
+        t = Table(title=title)
+        t.add_column("topic")
+        t.add_column("messages", justify="right")
+        for topic, n in sorted(counts.items()):
+            t.add_row(topic, str(n))
+        Console(stderr=True).print(t)
     _partial_exit(report, allow_partial)
 
 
