@@ -125,20 +125,22 @@ class Node:
 
     def subscribe(self, key: str, msg_type: type[M] | None, handler: Callable[[M, str], None],
                   qos: QoS = QoS.COMMAND, fetch_latest: bool = False,
-                  check: Callable[[M], None] | None = None) -> Subscriber[M]:
-        """``check(msg)`` raising DecodeError (e.g. BoundsError) rejects the message before ``handler``."""
+                  check: Callable[[M], None] | None = None, with_source: bool = False) -> Subscriber[M]:
+        """``check(msg)`` raising DecodeError (e.g. BoundsError) rejects the message before ``handler``;
+        ``with_source``: ``handler(msg, key, source)`` with the publisher's zenoh id (see Subscriber)."""
         if check is not None:
             handler = self._checked(handler, check)
-        return self._keep(Subscriber(self.session, key, msg_type, handler, qos, self.stats, fetch_latest))
+        return self._keep(Subscriber(self.session, key, msg_type, handler, qos, self.stats, fetch_latest,
+                                     with_source=with_source))
 
     def _checked(self, handler: Callable[[M, str], None], check: Callable[[M], None]) -> Callable[[M, str], None]:
-        def checked(msg: M, key: str) -> None:
+        def checked(msg: M, key: str, *source: str | None) -> None:
             try:
                 check(msg)
             except DecodeError as e:  # counted with the decode errors of the key, dropped
                 self.stats.rejected(key, e)
                 return
-            handler(msg, key)
+            handler(msg, key, *source)
         return checked
 
     def queryable(self, key: str, handler: Callable[[bytes | None], list[Message]]) -> Queryable:

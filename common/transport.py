@@ -335,12 +335,17 @@ class Subscriber(Generic[M]):
     handler's ``recv`` (which releases the GIL) decodes and calls ``handler``. ``msg_type=None``
     accepts any known message (tools). ``fetch_latest=True`` first queries the key so a late
     subscriber gets a latched value (the map) from a :class:`LatchedPublisher`.
+    ``with_source=True`` calls ``handler(msg, key, source)``: the publishing session's zenoh id as the
+    transport gives it (a sample's source_info, which a :class:`LatchedPublisher` sets; a reply's
+    replier id), or None. The sender chooses what it puts in source_info: it tells publishers apart,
+    it does not authenticate them (the router's roles do, services/security/roles.py).
     """
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[M] | None,
                  handler: Callable[[M, str], None], qos: QoS = QoS.COMMAND, stats: Stats | None = None,
-                 fetch_latest: bool = False, raw: bool = False) -> None:
+                 fetch_latest: bool = False, raw: bool = False, with_source: bool = False) -> None:
         self.key = key
+        self._with_source = with_source
         self.msg_type = msg_type
         self.stats = stats or Stats()
         self._handler = handler
@@ -362,7 +367,9 @@ class Subscriber(Generic[M]):
                 sample = handler.recv()
             except zenoh.ZError:  # undeclared: the channel is closed
                 return
-            self._deliver(str(sample.key_expr), sample.payload.to_bytes())
+            info = sample.source_info
+            self._deliver(str(sample.key_expr), sample.payload.to_bytes(),
+                          str(info.source_id.zid) if info is not None and info.source_id is not None else None)
 
     def _fetch(self, session: zenoh.Session) -> None:
         """Query the latched value until one arrives, by the query or by the subscription.
@@ -375,22 +382,24 @@ class Subscriber(Generic[M]):
             try:
                 for reply in session.get(self.key, timeout=2.0):
                     if reply.ok is not None and not self._delivered.is_set():  # a live sample is newer
-                        self._deliver(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                        rid = reply.replier_id
+                        self._deliver(str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
+                                      str(rid.zid) if rid is not None else None)
             except Exception as e:  # the session closed while fetching
                 log.debug("fetch of %s ended: %s", self.key, e)
                 return
             self._closed.wait(pause)
             pause = min(2 * pause, 2.0)
 
-    def _deliver(self, key: str, payload: bytes) -> None:
+    def _deliver(self, key: str, payload: bytes, source: str | None = None) -> None:
         with self._lock:
             self._delivered.set()
             try:
-                self._on_item(key, payload)
+                self._on_item(key, payload, source)
             except Exception:
                 log.exception("handler on %s failed; the service goes on", key)
 
-    def _on_item(self, key: str, payload: bytes) -> None:
+    def _on_item(self, key: str, payload: bytes, source: str | None = None) -> None:
         self.stats.received(key)
         if self._raw:
             self._handler(payload, key)  # type: ignore[arg-type]
@@ -400,7 +409,10 @@ class Subscriber(Generic[M]):
         except codec.DecodeError as e:
             self.stats.rejected(key, e)
             return
-        self._handler(msg, key)
+        if self._with_source:
+            self._handler(msg, key, source)  # type: ignore[call-arg]
+        else:
+            self._handler(msg, key)
 
     def close(self) -> None:
         self._closed.set()
@@ -419,13 +431,15 @@ class LatchedPublisher(Publisher[M]):
                  stats: Stats | None = None) -> None:
         super().__init__(session, key, msg_type, qos, stats)
         self._latest: bytes | None = None
+        self._sn = 0  # source_info's sequence number: subscribers tell this publisher from others
         channel = Channel(capacity=256)
         self._worker = _Worker(f"latched:{key}", channel, self._answer)
         self._queryable = session.declare_queryable(key, lambda q: channel.put(q))
 
     def put(self, msg: M) -> None:
         self._latest = codec.encode(msg)
-        self._pub.put(self._latest)
+        self._sn += 1
+        self._pub.put(self._latest, source_info=zenoh.SourceInfo(self._pub.id, self._sn))
         self.stats.published(self.key)
 
     def _answer(self, query: zenoh.Query) -> None:

@@ -16,6 +16,14 @@ sender learns why, but it does not replace the current goal). A new map that put
 or off the map does not replace a working map: it is logged and held until the sim's clock goes
 back (a reset, as when the sim restarts in another world) with the robot's pose free in it; a newer
 map replaces a held one. Exceptions in a loop step are counted and logged, and the loop goes on.
+
+Map publisher identity: the planner takes maps from one publisher, the first whose map it uses (its
+zenoh id, as the transport gives it: the sim's latched publisher sets it on each put, and a fetched
+map carries its replier's id). A map from another publisher, or from one that gives no id once a
+publisher is known, is counted as rejected on the map key, logged, and dropped, unless it is the
+same map (a restarted sim: its new id is then followed). The id is what the sender says: it keeps a
+second map source out by mistake or by a forged put that does not copy it; the router's roles
+(deploy/zenoh/router-roles.json5: only the sim may put a map) are what keep it out for sure.
 """
 
 from __future__ import annotations
@@ -50,6 +58,15 @@ class _Request:
     stamp: float
 
 
+class MapSourceError(BoundsError):
+    """A map from another publisher than the one the planner follows."""
+
+
+def _same_map(a: OccupancyGrid, b: OccupancyGrid) -> bool:
+    return (a.width, a.height, a.resolution, a.origin_x, a.origin_y) == (b.width, b.height, b.resolution, b.origin_x,
+                                                                        b.origin_y) and np.array_equal(a.data, b.data)
+
+
 class PlannerNode:
     def __init__(self, core: GlobalPlannerCore, opts: ZenohOptions = ZenohOptions(), keys: Keys = Keys(),
                  node_id: str | None = None) -> None:
@@ -62,7 +79,10 @@ class PlannerNode:
         self._pose: Odometry | None = None
         self._goal: Goal | None = None
         self._pending: _Request | None = None
-        self._new_map: OccupancyGrid | None = None
+        self._new_map: tuple[OccupancyGrid, str | None] | None = None
+        self._map_source: str | None = None  # the zenoh id of the map publisher the planner follows
+        self._map_msg: OccupancyGrid | None = None  # the last map taken from it
+        self.maps_foreign = 0
         self._new_obstacles: list[tuple[np.ndarray, float]] = []  # core state changes only in step()
         self._time_reset = False
         self._refused: tuple[Goal, str] | None = None  # the newest goal refused by the bounds check
@@ -72,7 +92,8 @@ class PlannerNode:
         self.plans = 0
         self.path_pub = self.node.latched(keys.waypoints, Path)
         self.status_pub = self.node.publisher(keys.nav_status, NavStatus)
-        self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True, check=check_grid)
+        self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True, check=check_grid,
+                            with_source=True)
         self.node.subscribe(keys.odom, Odometry, self._on_odom, qos=QoS.SENSOR,
                             check=lambda m: check_odometry(m, self._odom_area()))
         self.node.subscribe(keys.goal, Goal, self._on_goal, check=self._check_goal)
@@ -96,9 +117,9 @@ class PlannerNode:
         return Area(min(a.xmin, h.xmin), min(a.ymin, h.ymin), max(a.xmax, h.xmax), max(a.ymax, h.ymax))
 
     # --- handlers (subscriber threads): record and wake the loop ---------------------------
-    def _on_map(self, msg: OccupancyGrid, key: str) -> None:
+    def _on_map(self, msg: OccupancyGrid, key: str, source: str | None = None) -> None:
         with self._lock:
-            self._new_map = msg
+            self._new_map = (msg, source)
         self._wake.set()
 
     def _on_odom(self, msg: Odometry, key: str) -> None:
@@ -144,8 +165,8 @@ class PlannerNode:
                                           n_waypoints=0, distance_to_goal=0.0, detail=why))
         if time_reset:
             self.core.clear_obstacles()
-        if new_map is not None:
-            self._take_map(new_map)
+        if new_map is not None and self._from_map_source(*new_map):
+            self._take_map(new_map[0])
         if time_reset and self._held is not None:
             self._adopt_held()
         for pts, stamp in new_obstacles:
@@ -162,6 +183,24 @@ class PlannerNode:
         res = self.core.plan(start, (req.goal.x, req.goal.y), now)
         self.plans += 1
         self._publish(req.goal, res, now)
+
+    def _from_map_source(self, msg: OccupancyGrid, source: str | None) -> bool:
+        """Whether a map comes from the publisher the planner follows (it follows the first one)."""
+        known, last = self._map_source, self._map_msg
+        if known is None or source == known:
+            if known is None and source is not None:
+                self.log.info("map publisher %s", source)
+            self._map_source = source if source is not None else known
+            return True
+        if last is not None and _same_map(msg, last):
+            self.log.info("map publisher %s now (the same map as %s's)", source, known)
+            self._map_source = source if source is not None else known
+            return True
+        self.maps_foreign += 1
+        self.node.stats.rejected(self.keys.map, MapSourceError(
+            f"map {msg.width}x{msg.height} at {msg.resolution:g} m from publisher {source or '(no id)'} dropped: "
+            f"the planner takes maps from {known} ({self.maps_foreign} dropped)"))
+        return False
 
     def _take_map(self, msg: OccupancyGrid) -> None:
         try:
@@ -181,6 +220,7 @@ class PlannerNode:
                              msg.width, msg.height, msg.resolution, pose.x, pose.y)
             return
         self._held = None
+        self._map_msg = msg
         self._use_map(grid, area)
 
     def _adopt_held(self) -> None:
