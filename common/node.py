@@ -49,6 +49,17 @@ M = TypeVar("M", bound=Message)
 ROBOT_SERVICES = frozenset({"sim", "global_planner", "local_controller"})
 # "0": no periodic per-key counter lines (`agv up` and `agv demo` set it for their children unless --stats)
 STATS_LOG_ENV = "AGV_LOG_STATS"
+# seconds between those lines (default 10): bench/fuzz.py reads the counters off them every second
+STATS_PERIOD_ENV = "AGV_STATS_PERIOD"
+
+
+def stats_period_from_env(default: float = 10.0) -> float:
+    """``$AGV_STATS_PERIOD`` when it is a positive number of seconds, else ``default``."""
+    try:
+        period = float(os.environ.get(STATS_PERIOD_ENV, ""))
+    except ValueError:
+        return default
+    return period if period > 0 else default
 
 # set by the supervisor (services/stack/supervisor.py) for each child it starts
 HEARTBEAT_FILE_ENV = "AGV_HEARTBEAT_FILE"
@@ -91,14 +102,14 @@ def setup_logging(level: str = "INFO") -> None:
 
 class Node:
     def __init__(self, service: str, opts: ZenohOptions = ZenohOptions(), keys: Keys = Keys(),
-                 node_id: str | None = None, stats_period: float = 10.0) -> None:
+                 node_id: str | None = None, stats_period: float | None = None) -> None:
         self.service = service
         self.keys = keys
         self.node_id = node_id or f"{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.log = logging.getLogger(f"agv.{service}")
         self.stats = Stats(self.log)
         self.stop_event = threading.Event()
-        self._stats_period = stats_period
+        self.stats_period = stats_period if stats_period is not None else stats_period_from_env()
         self._entities: list[Any] = []
         self.session: zenoh.Session = open_session(opts)
         self._token = self.session.liveliness().declare_token(keys.alive(service, self.node_id))
@@ -183,12 +194,12 @@ class Node:
     def spin(self, step: Callable[[], None] | None = None, period: float = 0.05) -> None:
         """Run until stopped, calling ``step`` every ``period`` seconds (if given), guarded."""
         self.install_signal_handlers()
-        next_stats = time.monotonic() + self._stats_period
+        next_stats = time.monotonic() + self.stats_period
         while not self.stop_event.is_set():
             self.guard(step if step is not None else _nothing)
             self.stop_event.wait(period)
             if time.monotonic() >= next_stats:
-                next_stats += self._stats_period
+                next_stats += self.stats_period
                 self.log_stats()
 
     def log_stats(self) -> None:

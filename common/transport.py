@@ -469,7 +469,12 @@ class Queryable:
         self._handler = handler
         channel = Channel(capacity=256)
         self._worker = _Worker(f"queryable:{key}", channel, self._answer)
-        self._q = session.declare_queryable(key, lambda q: channel.put(q))
+        stats = self.stats
+
+        def on_query(q: zenoh.Query) -> None:  # zenoh's thread: hand off; a flood past 256 is counted
+            if not channel.put(q):
+                stats.dropped(key)
+        self._q = session.declare_queryable(key, on_query)
 
     def _answer(self, query: zenoh.Query) -> None:
         try:

@@ -91,7 +91,7 @@ class SimNode:
         self.node = Node("sim", opts, Keys(ns, robots[0]))
         self.pending = _Pending()
         self.stale_cmds = 0
-        self.stats_period = 10.0
+        self.stats_period = self.node.stats_period
         self._next_stats = time.monotonic() + self.stats_period
         self._collided: set[str] = set()
         self._map_pub = self.node.latched(Keys(ns, robots[0]).map, OccupancyGrid)
@@ -116,12 +116,15 @@ class SimNode:
     def _on_cmd_for(self, robot: str):
         pending = self.pending
         pending.raw[robot] = []
+        stats, key = self.node.stats, self.keys[robot].cmd_vel
 
         def on_sample(sample) -> None:  # zenoh's thread: copy the bytes and hand off, nothing more
             with pending.cond:
                 box = pending.raw[robot]
                 if len(box) < 1000:
                     box.append(sample.payload.to_bytes())
+                else:  # a flood: counted (a plain counter, no zenoh call), never queued without bound
+                    stats.dropped(key)
                 pending.cond.notify_all()
         return on_sample
 
