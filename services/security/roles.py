@@ -64,7 +64,7 @@ ROLES: dict[str, Role] = {
     "actor": Role("agv actor", publishes=("experience", "episodes"), never=("experience_ack",),
                   reads=("policy", "experience_ack"), asks=("policy",), services=("actor",)),
     "recorder": Role("agv record", reads=("everything",), asks=("map",), services=("recorder",)),
-    "operator": Role("agv goal, agv eval --distributed, teleop", publishes=("goal", "cmd_vel"), reads=("everything",),
+    "operator": Role("agv goal, teleop, the driver of agv eval --distributed", publishes=("goal", "cmd_vel"), reads=("everything",),
                      asks=("map", "waypoints", "policy", "sim_reset")),
     "viewer": Role("agv topics, agv echo, dashboards", reads=("everything",), asks=("map", "waypoints", "policy")),
 }
@@ -201,6 +201,21 @@ def client_json5(role: str, connect: str = DEPLOY_CONNECT, password: str = PLACE
                   "router's users file (the endpoint is the compose service name).",
                   f"Use: agv ... --zenoh-config deploy/zenoh/client-{role}.json5"]
     return _comment(header) + _fmt(client_config(role, connect, password, timeout_ms)) + "\n"
+
+
+def markdown_table(ns: str = DEFAULT_NS) -> str:
+    """The ACL as a table, one row per role (deploy/README.md holds it; a test compares)."""
+    p = KeyPatterns(ns)
+
+    def cell(names: tuple[str, ...]) -> str:
+        return ", ".join(f"`{getattr(p, n)}`" for n in names) or "-"
+
+    rows = ["| role (user) | who | publishes | subscribes to | answers queries on | may query | never |",
+            "|---|---|---|---|---|---|---|"]
+    for name, r in ROLES.items():
+        rows.append(f"| `{name}` | {r.does} | {cell(r.publishes)} | {cell(r.reads)} | {cell(r.serves)} | "
+                    f"{cell(r.asks)} | {cell(r.never)} |")
+    return "\n".join(rows) + "\n"
 
 
 # ---------------------------------------------------------------------------- credentials

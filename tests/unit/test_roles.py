@@ -85,3 +85,8 @@ def test_credentials_refuse_a_colon_in_a_user_name():
         roles.credentials_text({"a:b": "x"})
     pw = roles.throwaway_passwords()
     assert set(pw) == set(roles.ROLES) and len(set(pw.values())) == len(pw)
+
+
+def test_deploy_readme_holds_the_table():
+    text = (ZCONF.parent / "README.md").read_text()
+    assert roles.markdown_table() in text, "deploy/README.md's roles table is stale: paste roles.markdown_table()"
