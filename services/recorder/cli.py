@@ -181,8 +181,8 @@ def export(
     foxglove: Annotated[str | None, typer.Option("--foxglove", help="output MCAP with JSON + Foxglove schemas")] = None,
     ros2: Annotated[bool, typer.Option("--ros2", help="write OUT as a ROS 2 bag: ros2msg schemas, CDR messages "
                                                       "on /scan /odom /map /plan /tf (`ros2 bag play OUT`)")] = False,
-    robot: Annotated[str | None, typer.Option("--robot", help="with --ros2: the robot to export (needed when "
-                                                              "the recording has several)")] = None,
+    ros2_robot: Annotated[str | None, typer.Option("--ros2-robot", help="with --ros2: the robot to export "
+                                                                         "(needed when the recording has several)")] = None,
     allow_partial: AllowPartialOpt = False,
 ) -> None:
     """Re-encode a recording: for Foxglove (--foxglove OUT: LaserScan, Grid, poses, transforms; the rest
@@ -219,7 +219,7 @@ def export(
         from services.ros2.export import ExportError, export_ros2
 
         try:
-            outputs.append((f"{out} (ros2 bag play {out})", export_ros2(records, out, robot)))
+            outputs.append((f"{out} (ros2 bag play {out})", export_ros2(records, out, ros2_robot)))
         except ExportError as e:
             fail(f"{path}: {e}")
         except OSError as e:

@@ -57,7 +57,7 @@ def export_ros2(records: list[Recorded], dst: str | IO[bytes], robot: str | None
     robots = robots_of(records)
     if robot is None:
         if len(robots) > 1:
-            raise ExportError(f"the recording has robots {', '.join(robots)}: say which with --robot")
+            raise ExportError(f"the recording has robots {', '.join(robots)}: say which with --ros2-robot")
         robot = robots[0] if robots else None
     writer = Writer(dst, compression=CompressionType.ZSTD)
     writer.start(profile="ros2", library=LIBRARY)

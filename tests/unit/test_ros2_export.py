@@ -132,6 +132,11 @@ def test_several_robots_need_robot(tmp_path):
     with pytest.raises(ExportError, match="r0, r1"):
         export_ros2(records, str(dst))
     assert export_ros2(records, str(dst), robot="r1")["/odom"] == 12
+    r = subprocess.run(AGV + ["export", "--ros2", str(src), str(dst)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--ros2-robot" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = subprocess.run(AGV + ["export", "--ros2", str(src), str(dst), "--ros2-robot", "r1"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
 
 
 def test_cli(tmp_path):
