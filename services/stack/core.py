@@ -152,7 +152,7 @@ class NavStack:
 
     def run_episode(self, ep: Episode, time_limit: float, trace: Trace | None = None,
                     on_step: Callable[[Odometry], None] | None = None) -> EpisodeResult:
-        goal_id = uuid.UUID(int=ep.seed & ((1 << 128) - 1)).hex[:8]
+        goal_id = uuid.UUID(int=ep.seed & ((1 << 128) - 1)).hex[-8:]  # the low bits: the seed shows
         self.tally = CommandTally()
         self.stages: list[str] = []  # per plan: the planner stage that produced it
         odom, scan = self._latest(self.sim.reset(seed=ep.seed, start=ep.start, goal=ep.goal))
