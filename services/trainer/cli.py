@@ -173,7 +173,9 @@ def register(app: typer.Typer) -> None:
         algo: Annotated[list[str], typer.Option("--algo", help="controllers to evaluate (repeatable): "
                                                  + ", ".join(CONTROLLERS))],
         weights: Annotated[list[str] | None, typer.Option("--weights", help="weights per --algo, in order ('-' = shipped)")] = None,
-        world: Annotated[str, typer.Option()] = "open8x8",
+        world: Annotated[str, typer.Option(
+            help="world(s); a generated family without a seed (gen:mixed) evaluates on the fixed set "
+                 "agv train local evaluates on (default --eval-worlds, the benchmark's sensing)")] = "open8x8",
         episodes: Annotated[int, typer.Option()] = 200,
         seed: Annotated[int, typer.Option(help="first episode seed (targets)")] = 10_000,
         goals: Annotated[str, typer.Option(help="random or line_of_sight")] = "random",
@@ -191,10 +193,14 @@ def register(app: typer.Typer) -> None:
         import torch
 
         torch.set_num_threads(1)
+        from services.sim.env import RewardConfig
         from services.trainer.envs import make_env
         from services.trainer.evaluate import evaluate_named
+        from services.trainer.worlds import make_eval_env, uses_schedule
 
-        env = make_env(world, goals)
+        # a generated family without a seed: the fixed evaluation set `agv train local` evaluates on
+        env = (make_eval_env(LocalTrainConfig(world=world, goals=goals), RewardConfig()) if uses_schedule(world)
+               else make_env(world, goals))
         rows = []
         try:
             for a, w in zip(algo, ws, strict=True):

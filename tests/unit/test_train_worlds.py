@@ -191,3 +191,13 @@ def test_training_log_carries_ranges_and_draws(tmp_path):
     eps = [r for r in recs if r["type"] == "episode"]
     assert eps and all(0.01 <= r["sensors"]["noise_std"] <= 0.015 and r["world"].startswith("gen:clutter")
                        for r in eps)
+
+
+def test_train_eval_on_a_generated_family_uses_the_fixed_set():
+    from services.cli import app
+
+    args = ["train", "eval", "--algo", "pid", "--world", "gen:clutter:n=5", "--episodes", "3"]
+    runs = [CliRunner().invoke(app, args) for _ in range(2)]
+    assert all(r.exit_code == 0 for r in runs), runs[0].output
+    rows = [json.loads(r.stdout.strip().splitlines()[-1])["results"][0] for r in runs]
+    assert rows[0] == rows[1] and rows[0]["episodes"] == 3
