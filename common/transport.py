@@ -1,7 +1,7 @@
 """Zenoh configuration, sessions and typed pub/sub/query helpers (DESIGN.md section 3).
 
 Defaults are safe for one machine: peer mode, listening on 127.0.0.1 only, multicast scouting off,
-gossip on. Peers meet at a fixed rendezvous endpoint (``tcp/127.0.0.1:7447``, or
+gossip on, shared memory off (see ``SHM_DEFAULT``). Peers meet at a fixed rendezvous endpoint (``tcp/127.0.0.1:7447``, or
 ``$AGV_ZENOH_RENDEZVOUS``): the first process to start listens there, later ones listen on an
 ephemeral loopback port and connect to it. ``--connect``, ``--listen``, ``--mode`` and
 ``--zenoh-config`` override all of this, so the same code runs across hosts through routers.
@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import threading
 import time
 from collections import deque
@@ -65,6 +66,29 @@ class _FileFacts:
     mode: str | None
     sets_listen: bool
     sets_connect: bool
+    sets_shared_memory: bool = False
+
+
+# Zenoh 1.10's shared-memory transport is on by default: any local peer that sends a payload of
+# 3 KiB or more gets a 16 MiB pool, and every session it reaches maps that pool; the mapping stays
+# after the sender's session closes. So each new local sender of large payloads (each reconnect of a
+# hostile client) added 16 MB to the RSS of every receiver and of the router, for good (issue 16:
+# "RSS grows about 20 MB per 12k malformed payloads"; bench/fuzz.py --reconnect-every measures it).
+# Our payloads are small enough for loopback TCP, so it is off unless a --zenoh-config file turns it
+# on (a peer with it on then still talks to us over TCP: it is negotiated per session).
+SHM_DEFAULT = "false"
+_COMMENTS = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
+
+
+def _names_shared_memory(path: str) -> bool:
+    """True when a config file (comments aside) says anything about transport/shared_memory: zenoh
+    reports this key as set (true) whether the file sets it or not, so the text decides."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = _COMMENTS.sub("", f.read())
+    except (OSError, UnicodeDecodeError):
+        return False
+    return re.search(r"\bshared_memory\b", text) is not None
 
 
 def _load_file(path: str) -> tuple[zenoh.Config, _FileFacts]:
@@ -77,7 +101,7 @@ def _load_file(path: str) -> tuple[zenoh.Config, _FileFacts]:
     mode = json.loads(conf.get_json("mode"))
     listen = json.loads(conf.get_json("listen/endpoints"))
     connect = json.loads(conf.get_json("connect/endpoints"))
-    return conf, _FileFacts(mode, listen != _UNSET_LISTEN, connect not in ([], None))
+    return conf, _FileFacts(mode, listen != _UNSET_LISTEN, connect not in ([], None), _names_shared_memory(path))
 
 
 def effective_mode(opts: ZenohOptions) -> str:
@@ -94,7 +118,7 @@ def build_config(opts: ZenohOptions, listen: Iterable[str] | None = None,
     """A zenoh Config: a --zenoh-config file merged over our safe defaults.
 
     The file decides what it sets; what it leaves out keeps the defaults (peer mode or --mode,
-    multicast scouting off, gossip on, listening on 127.0.0.1 only), so a file that only sets, say,
+    multicast scouting off, gossip on, listening on 127.0.0.1 only, shared memory off), so a file that only sets, say,
     timestamping does not turn multicast on or listen on every interface (zenoh's own defaults)."""
     facts = _FileFacts(None, False, False)
     if opts.config_file:
@@ -108,6 +132,8 @@ def build_config(opts: ZenohOptions, listen: Iterable[str] | None = None,
         conf.insert_json5("scouting/multicast/enabled", "false")
     if json.loads(conf.get_json("scouting/gossip/enabled")) is None:
         conf.insert_json5("scouting/gossip/enabled", "true")
+    if not facts.sets_shared_memory:
+        conf.insert_json5("transport/shared_memory/enabled", SHM_DEFAULT)
     if listen is None and not facts.sets_listen:
         listen = [] if mode == "client" else [rendezvous_endpoint()] if mode == "router" else [LOOPBACK_ANY_PORT]
     if listen is not None:
