@@ -203,6 +203,12 @@ def message_for_key(key: str) -> type[m.Message] | None:
     return None
 
 
+def robot_of(key: str) -> str | None:
+    """The robot of a per-robot topic key ``{ns}/{robot}/{leaf}`` (odom, laser_scan, ...), else None."""
+    parts = key.split("/")
+    return parts[1] if len(parts) == 3 and parts[2] in _ROBOT_LEAVES else None
+
+
 def parse_robot_alive(key: str) -> tuple[str, str, str] | None:
     """(robot, service, id) from a token ``{ns}/{robot}/alive/{service}/{id}``."""
     parts = key.split("/")

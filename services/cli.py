@@ -22,6 +22,7 @@ _SERVICE_CLIS = (
     "services.trainer.dist_cli",
     "services.recorder.cli",
     "services.ros2.cli",
+    "services.viewer.cli",
     "services.stack.cli",
     "services.stack.plan_cli",
     "services.stack.bench_cli",

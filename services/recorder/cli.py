@@ -178,21 +178,22 @@ def _replay_progress(node, total: int, span: float, rate: float, loop: bool):
 def export(
     path: Annotated[str, typer.Argument(help="an MCAP file written by `agv record`")],
     out: Annotated[str | None, typer.Argument(help="with --ros2: the ROS 2 bag to write (one MCAP file)")] = None,
-    foxglove: Annotated[str | None, typer.Option("--foxglove", help="output MCAP with JSON + Foxglove schemas")] = None,
+    foxglove: Annotated[str | None, typer.Option("--foxglove", help="output MCAP with Foxglove's schemas, "
+                                                                         "as `agv view` streams them")] = None,
     ros2: Annotated[bool, typer.Option("--ros2", help="write OUT as a ROS 2 bag: ros2msg schemas, CDR messages "
                                                       "on /scan /odom /map /plan /tf (`ros2 bag play OUT`)")] = False,
     ros2_robot: Annotated[str | None, typer.Option("--ros2-robot", help="with --ros2: the robot to export "
                                                                          "(needed when the recording has several)")] = None,
     allow_partial: AllowPartialOpt = False,
 ) -> None:
-    """Re-encode a recording: for Foxglove (--foxglove OUT: LaserScan, Grid, poses, transforms; the rest
-    as JSON), or as a ROS 2 bag (--ros2 IN OUT)."""
+    """Re-encode a recording: for Foxglove (--foxglove OUT: the topics and schemas of `agv view`, the
+    rest as JSON), or as a ROS 2 bag (--ros2 IN OUT)."""
     import os
 
     from rich.console import Console
     from rich.table import Table
 
-    from services.recorder.core import RecordingError, export_records, read_recording_report
+    from services.recorder.core import RecordingError, read_recording_report
 
     if ros2 and out is None:
         fail("--ros2 needs the output file: agv export --ros2 IN.mcap OUT.mcap")
@@ -210,6 +211,9 @@ def export(
     _warn(report)
     outputs = []
     if foxglove is not None:
+        # the live view's own conversion (services/viewer/export.py), so `agv view` and this never disagree
+        from services.viewer.export import export_records
+
         try:
             outputs.append((f"{foxglove} (open in Foxglove)", export_records(records, foxglove)))
         except OSError as e:

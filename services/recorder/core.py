@@ -1,4 +1,4 @@
-"""Recording, replay and Foxglove export of wire traffic, as pure logic (no zenoh).
+"""Recording and replay of wire traffic, as pure logic (no zenoh).
 
 A recording is an MCAP file with one channel per key expression. Messages keep their wire bytes
 (message encoding ``msgpack``, the envelope of DESIGN.md section 2), and each message type has a
@@ -6,8 +6,8 @@ A recording is an MCAP file with one channel per key expression. Messages keep t
 tool can list what a file holds. ``log_time`` is the receive time (ns since the Unix epoch) and
 ``publish_time`` is the message ``stamp`` (simulation seconds -> ns) where the type has one.
 
-``export_foxglove`` re-encodes a recording as JSON messages with Foxglove's well-known schemas, so
-Foxglove opens it in its 3D and plot panels (see ``deploy/README.md`` for the mapping).
+The Foxglove export (``agv export --foxglove``) is the live view's conversion run over a recording:
+services/viewer/export.py (see ``deploy/README.md`` for the mapping).
 
 A SIGKILLed recorder loses at most about a second: chunks are at most ``CHUNK_SIZE`` and the writer
 closes the chunk in progress, flushes and fsyncs at least every ``FLUSH_PERIOD`` s. Reading goes
@@ -18,7 +18,6 @@ what was missing, and :func:`recover` writes what was read as a finished file.
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import json
 import math
@@ -29,12 +28,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import IO, Any
 
-import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from common import codec
 from common.keys import message_for_key
-from common.messages import BY_TYPE, LaserScan, Message, OccupancyGrid, Odometry, Path
+from common.messages import BY_TYPE, Message
 from services.recorder import salvage
 
 MESSAGE_ENCODING = "msgpack"
@@ -369,148 +367,3 @@ def replay(records: list[Recorded], rate: float, publish: Callable[[Recorded], N
         n += 1
         start = max(start + period, clock())  # the next pass; never in the past
     return sent
-
-
-# ---------------------------------------------------------------------------- Foxglove export
-# Foxglove's well-known JSON schemas (foxglove/schemas, jsonschema flavour), reduced to the fields
-# we fill. Times are {sec, nsec}; the world frame is "map" and the robot frame "<robot>/base_link".
-
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-_VEC3 = {"type": "object", "properties": {a: {"type": "number"} for a in "xyz"}}
-_QUAT = {"type": "object", "properties": {a: {"type": "number"} for a in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-
-
-def _obj(title: str, props: dict[str, Any]) -> dict[str, Any]:
-    return {"title": title, "type": "object", "properties": props}
-
-
-FOXGLOVE_SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.LaserScan": _obj("foxglove.LaserScan", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
-        "start_angle": {"type": "number"}, "end_angle": {"type": "number"},
-        "ranges": {"type": "array", "items": {"type": "number"}},
-        "intensities": {"type": "array", "items": {"type": "number"}}}),
-    "foxglove.PoseInFrame": _obj("foxglove.PoseInFrame", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}),
-    "foxglove.PosesInFrame": _obj("foxglove.PosesInFrame", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE}}),
-    "foxglove.FrameTransform": _obj("foxglove.FrameTransform", {
-        "timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
-        "translation": _VEC3, "rotation": _QUAT}),
-    "foxglove.Grid": _obj("foxglove.Grid", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
-        "column_count": {"type": "integer"},
-        "cell_size": {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
-        "row_stride": {"type": "integer"}, "cell_stride": {"type": "integer"},
-        "fields": {"type": "array", "items": {"type": "object", "properties": {
-            "name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
-        "data": {"type": "string", "contentEncoding": "base64"}}),
-}
-_INT8 = 2  # foxglove.NumericType.INT8
-WORLD_FRAME = "map"
-
-
-def _time(ns: int) -> dict[str, int]:
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
-def _pose(x: float, y: float, theta: float = 0.0) -> dict[str, Any]:
-    # a yaw-only quaternion: rotation of theta about +z
-    return {"position": {"x": x, "y": y, "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(theta / 2), "w": math.cos(theta / 2)}}
-
-
-def _robot_frame(key: str) -> str:
-    parts = key.split("/")
-    return f"{parts[1]}/base_link" if len(parts) >= 3 else "base_link"
-
-
-def _plain_json(v: Any) -> Any:
-    if isinstance(v, np.ndarray):
-        return [_plain_json(x) for x in v.tolist()] if v.ndim > 1 else \
-            [None if isinstance(x, float) and not math.isfinite(x) else x for x in v.tolist()]
-    if isinstance(v, bytes):
-        return base64.b64encode(v).decode()
-    return v
-
-
-def foxglove_messages(key: str, msg: Message, ns: int) -> list[tuple[str, str, dict[str, Any]]]:
-    """(topic, schema name, JSON object) for one recorded message; see deploy/README.md."""
-    ts = _time(ns)
-    out: list[tuple[str, str, dict[str, Any]]] = []
-    if isinstance(msg, LaserScan):
-        n = msg.ranges.shape[0]
-        end = msg.angle_min + msg.angle_increment * max(n - 1, 0)
-        # JSON has no inf/NaN and foxglove.LaserScan no range limits: a beam with no return becomes
-        # 0 m, a point at the sensor hidden under the robot (a real return is >= range_min > 0)
-        ranges = [float(r) if math.isfinite(r) else 0.0 for r in msg.ranges.tolist()]
-        out.append((key, "foxglove.LaserScan", {
-            "timestamp": ts, "frame_id": _robot_frame(key), "pose": _pose(0.0, 0.0),
-            "start_angle": msg.angle_min, "end_angle": end, "ranges": ranges, "intensities": []}))
-    elif isinstance(msg, Odometry):
-        out.append((key, "foxglove.PoseInFrame", {
-            "timestamp": ts, "frame_id": WORLD_FRAME, "pose": _pose(msg.x, msg.y, msg.theta)}))
-        pose = _pose(msg.x, msg.y, msg.theta)
-        out.append(("/tf", "foxglove.FrameTransform", {
-            "timestamp": ts, "parent_frame_id": WORLD_FRAME, "child_frame_id": _robot_frame(key),
-            "translation": pose["position"], "rotation": pose["orientation"]}))
-    elif isinstance(msg, OccupancyGrid):
-        # row 0 is the lowest y in both, and Foxglove's grid pose is the corner of cell (0, 0)
-        out.append((key, "foxglove.Grid", {
-            "timestamp": ts, "frame_id": WORLD_FRAME, "pose": _pose(msg.origin_x, msg.origin_y),
-            "column_count": msg.width, "cell_size": {"x": msg.resolution, "y": msg.resolution},
-            "row_stride": msg.width, "cell_stride": 1,
-            "fields": [{"name": "occupancy", "offset": 0, "type": _INT8}],
-            "data": base64.b64encode(np.ascontiguousarray(msg.data, "<i1").tobytes()).decode()}))
-    elif isinstance(msg, Path):
-        out.append((key, "foxglove.PosesInFrame", {
-            "timestamp": ts, "frame_id": WORLD_FRAME,
-            "poses": [_pose(float(x), float(y)) for x, y in msg.points.tolist()]}))
-    else:  # everything else as plain JSON of its fields (plots and raw message panels read it)
-        out.append((key, msg.TYPE, {f.name: _plain_json(getattr(msg, f.name)) for f in dataclasses.fields(msg)}))
-    return out
-
-
-def plain_schema(msg_type: str) -> dict[str, Any]:
-    cls = BY_TYPE[msg_type]
-    props = {}
-    for f in dataclasses.fields(cls):
-        if "array" in f.metadata:
-            props[f.name] = {"type": "array"}
-        else:
-            props[f.name] = _field_schema(f)
-    return {"title": msg_type, "type": "object", "properties": props}
-
-
-def export_foxglove(src: str, dst: str | IO[bytes]) -> Counter[str]:
-    """Re-encode a recording as JSON + jsonschema for Foxglove; returns messages per output topic.
-    Recorded payloads that no longer decode (a newer version) are skipped."""
-    return export_records(read_recording(src), dst)
-
-
-def export_records(records: list[Recorded], dst: str | IO[bytes]) -> Counter[str]:
-    """:func:`export_foxglove` of records already read."""
-    writer = Writer(dst, compression=CompressionType.NONE)
-    writer.start(profile="", library="agvnav-export")
-    schemas: dict[str, int] = {}
-    channels: dict[str, int] = {}
-    written: Counter[str] = Counter()
-    for rec in records:
-        try:
-            msg = validate(rec.key, rec.payload)
-        except codec.DecodeError:
-            written["<skipped>"] += 1
-            continue
-        for topic, schema_name, obj in foxglove_messages(rec.key, msg, rec.log_time_ns):
-            if topic not in channels:
-                if schema_name not in schemas:
-                    body = FOXGLOVE_SCHEMAS.get(schema_name) or plain_schema(schema_name)
-                    schemas[schema_name] = writer.register_schema(schema_name, SCHEMA_ENCODING,
-                                                                  json.dumps(body).encode())
-                channels[topic] = writer.register_channel(topic, "json", schemas[schema_name])
-            writer.add_message(channels[topic], log_time=rec.log_time_ns, publish_time=rec.publish_time_ns,
-                               data=json.dumps(obj, separators=(",", ":"), allow_nan=False).encode())
-            written[topic] += 1
-    writer.finish()
-    return written

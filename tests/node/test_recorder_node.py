@@ -129,9 +129,10 @@ def test_record_then_replay(rendezvous, keys, tmp_path):
     with open(fox, "rb") as f:
         stats = make_reader(f).get_summary()
     by_topic = {ch.topic: stats.statistics.channel_message_counts[cid] for cid, ch in stats.channels.items()}
-    assert by_topic[keys.laser_scan] == 20 and by_topic["/tf"] == 20 and by_topic[keys.map] == 1
+    # the live view's topics (services/viewer/core.py)
+    assert by_topic[f"/{keys.robot}/scan"] == 20 and by_topic["/tf"] == 20 and by_topic["/map"] == 1
     assert {stats.schemas[ch.schema_id].name for ch in stats.channels.values()} >= {
-        "foxglove.LaserScan", "foxglove.Grid", "foxglove.PoseInFrame", "foxglove.FrameTransform"}
+        "foxglove.LaserScan", "foxglove.Grid", "foxglove.PoseInFrame", "foxglove.FrameTransforms"}
 
 
 def test_record_duration_finishes_the_file(rendezvous, keys, tmp_path):

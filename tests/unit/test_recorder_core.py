@@ -1,5 +1,5 @@
 """Recorder core: MCAP round trip of every message type, replay timing with an injected clock,
-key matching, and the Foxglove export."""
+and key matching (the Foxglove export: tests/unit/test_viewer_core.py)."""
 
 from __future__ import annotations
 
@@ -181,37 +181,7 @@ def test_replay_loops_and_stops():
         core.schedule([0, 1], 0.0)
 
 
-def test_foxglove_export(tmp_path):
-    src = tmp_path / "src.mcap"
-    rec = core.McapRecorder(str(src))
-    for i, (key, msg) in enumerate(one_of_each()):
-        rec.add(key, codec.encode(msg), 1_000_000_000 * (i + 1))
-    rec.close()
-    dst = tmp_path / "fox.mcap"
-    counts = core.export_foxglove(str(src), str(dst))
-    assert counts["/tf"] == 1 and counts["agv/r0/odom"] == 1
-    with open(dst, "rb") as f:
-        out = {ch.topic: (sch.name, sch.encoding, ch.message_encoding, json.loads(msg.data))
-               for sch, ch, msg in make_reader(f).iter_messages()}
-    assert {(enc, menc) for _, enc, menc, _ in out.values()} == {("jsonschema", "json")}
-    name, _, _, scan = out["agv/r0/laser_scan"]
-    assert name == "foxglove.LaserScan"
-    assert scan["ranges"] == [1.0, 0.0, 2.0]  # inf (no return) -> 0 m, valid JSON
-    assert math.isclose(scan["end_angle"], math.pi / 2, abs_tol=1e-6)
-    assert scan["frame_id"] == "r0/base_link"
-    name, _, _, pose = out["agv/r0/odom"]
-    assert name == "foxglove.PoseInFrame" and pose["pose"]["position"] == {"x": 0.5, "y": -0.5, "z": 0.0}
-    assert math.isclose(2 * math.atan2(pose["pose"]["orientation"]["z"], pose["pose"]["orientation"]["w"]), 0.3)
-    name, _, _, grid = out["agv/map"]
-    assert name == "foxglove.Grid" and grid["column_count"] == 3 and grid["cell_size"]["x"] == 0.05
-    import base64
-    assert list(np.frombuffer(base64.b64decode(grid["data"]), "<i1")) == [0, 100, -1, 0, 0, 100]
-    name, _, _, path = out["agv/r0/waypoints"]
-    assert name == "foxglove.PosesInFrame" and len(path["poses"]) == 3
-    assert path["poses"][2]["position"]["x"] == 4.0
-    name, _, _, status = out["agv/r0/nav_status"]
-    assert name == "NavStatus" and status["state"] == "driving"
-    assert out["agv/policy/oddpg"][3]["blob"] == base64.b64encode(b"\x00\x01weights").decode()
+# the Foxglove export is the live view's conversion: tests/unit/test_viewer_core.py
 
 
 # ---------------------------------------------------------------------------- torn and corrupted files
