@@ -52,9 +52,10 @@ def _zenoh_args(zenoh: ZenohArgs) -> list[str]:
 
 def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, seed: int, clock: str,
                 rtf: float, zargs: list[str], embedded_router: str | None,
-                role_args: dict[str, list[str]] | None = None):
-    """The router (when embedded) and the three services; ``role_args`` adds options to a service
-    by its role name (`agv up --secure`: each its own client config)."""
+                role_args: dict[str, list[str]] | None = None, view_port: int | None = None):
+    """The router (when embedded) and the three services, and `agv view` on ``view_port`` when given;
+    ``role_args`` adds options to a service by its role name (`agv up --secure`: each its own client
+    config)."""
     from services.stack.supervisor import ServiceSpec, agv_argv
 
     own = role_args or {}
@@ -72,6 +73,9 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, 
         ServiceSpec("controller", agv_argv("controller", "--algo", controller, "--robot", robot, *common,
                                            *own.get("controller", []))),
     ]
+    if view_port is not None:
+        specs.append(ServiceSpec("viewer", agv_argv("view", "--port", str(view_port), *common,
+                                                    *own.get("viewer", []))))
     return specs
 
 
@@ -86,6 +90,9 @@ def up(
     stats: Annotated[bool, typer.Option("--stats", help="each service logs its per-key counters every 10 s")] = False,
     secure: Annotated[bool, typer.Option("--secure", help="roles on the bus: a loopback router with the roles ACL and "
                                          "throwaway credentials; each service logs in as its role")] = False,
+    view: Annotated[bool, typer.Option("--view", help="also start `agv view`: the stack live in Foxglove "
+                                                      "(ws://127.0.0.1:8765)")] = False,
+    view_port: Annotated[int, typer.Option("--view-port", help="with --view: its port on 127.0.0.1")] = 8765,
     zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Start sim, planner and controller as supervised processes (a crashed one is restarted)."""
@@ -98,6 +105,7 @@ def up(
     _check_world(world)
     zenoh.keys()
     zenoh.options()
+    view_at = _view_port(view, view_port)
     explicit = bool(zenoh.connect or zenoh.listen or zenoh.zenoh_config)
     if secure:
         if explicit or zenoh.mode != "peer":
@@ -106,7 +114,8 @@ def up(
 
         with SecureStack(zenoh.ns) as sec:
             specs = [sec.router_spec(), *stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock,
-                                                      rtf, [], None, role_args=sec.role_args())]
+                                                      rtf, [], None, role_args=sec.role_args(),
+                                                      view_port=view_at)]
             sec.announce()
             code = Supervisor(specs).run()
         raise typer.Exit(code)
@@ -115,9 +124,20 @@ def up(
         logging.getLogger("agv.up").info("a router or peer already listens at %s: joining it", router)
         router, zenoh = None, dataclasses.replace(zenoh, connect=(rendezvous_endpoint(),))
     specs = stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock, rtf,
-                        _zenoh_args(zenoh), router)
+                        _zenoh_args(zenoh), router, view_port=view_at)
     # 1 when the supervisor gave a service up (it said why in one line): docker or systemd sees it
     raise typer.Exit(Supervisor(specs).run())
+
+
+def _view_port(view: bool, port: int) -> int | None:
+    """--view's port (None without --view); a bad or taken one is one line and exit 2."""
+    if not view:
+        return None
+    if not 0 < port <= 65535:
+        fail(f"--view-port must be 1..65535, not {port}")
+    if _endpoint_in_use(f"tcp/127.0.0.1:{port}"):
+        fail(f"--view-port {port}: something already listens on 127.0.0.1:{port} (another agv view?)")
+    return port
 
 
 def _quiet_counters(stats: bool) -> None:

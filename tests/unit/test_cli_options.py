@@ -29,6 +29,7 @@ WITHOUT = {
     "actor": {"robot"},
     "record": {"robot"},
     "replay": {"robot"},
+    "view": {"robot"},  # every robot of the namespace; --robots picks some
     "up": {"log_level"},
     "goal": {"log_level"},
 }
