@@ -1,0 +1,602 @@
+"""The mapper's pure logic: a log-odds occupancy grid built from laser scans, correlative scan
+matching of each scan against the map built so far, and the odometry-drift correction. No zenoh.
+
+**Occupancy grid** (as gmapping / slam_toolbox keep it): each cell holds the log-odds
+L = log(p / (1 - p)) of being occupied, 0 = unknown. Per scan, at the pose the scan was taken
+from, every beam with a return marks its end cell with ``l_occ`` and the cells the beam crossed on
+the way with ``l_free`` (each cell at most once per scan; a cell that is some beam's end is not also
+freed by another beam), then L is clamped to [l_min, l_max] so the map stays able to change. The
+cells a beam crosses are those of the integer DDA from the robot's cell to the end cell (the end
+cell excluded), the same set Bresenham's algorithm draws. A return is marked ``hit_depth`` (half a
+cell) behind the measured point: a surface on a cell boundary then marks the cell of the obstacle
+it belongs to, not the free cell in front of it. Beams without a return (inf / NaN: a dropout or
+nothing within range) say nothing. The grid grows, in whole cells on the 0.05 m lattice, whenever a
+scan reaches past its edge. As a map it is trinary with map_server's thresholds: p > 0.65 occupied,
+p < 0.196 free, else unknown.
+
+**Scan matching** (correlative, Olson 2009, as slam_toolbox and Cartographer's real-time matcher):
+the map's occupied cells give a likelihood field f = exp(-d^2 / 2 sigma^2), d the distance to the
+nearest occupied cell (scipy.ndimage.distance_transform_edt). A search over (dx, dy, dtheta) around
+the predicted pose scores each candidate by the mean of f at the scan's end points: first on a
+coarse lattice (whole cells, 1 degree; integer lookups of a padded field), searched by branch and
+bound (a 3 x 3 max-pooled field bounds each block of candidates, blocks are opened best bound
+first until none can beat the best score found), then a point-to-line ICP refinement from the best
+candidate against each occupied cell's mean hit point (a scipy KD-tree; normals from each point's
+neighbours), which recovers what the 0.05 m / 1 degree lattice cannot. The covariance is the spread
+of the lattice scores round the best: candidates weighted by exp(k (s - s_best)) give a weighted
+covariance of their offsets, plus the lattice's own quantisation (step^2 / 12). A match with too
+few points, a map with too few occupied cells, or a best score under ``min_score`` is not trusted:
+the prediction stands, with a covariance that grows with the distance driven unmatched.
+
+**Drift correction**: the mapper keeps the correction T (map <- odom); the prediction for a scan is
+T * odom, the match turns it into the estimate E, and T becomes E * odom^-1, so the odometry's drift
+is taken out at every matched scan and the estimate between scans follows the odometry.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
+
+
+def logit(p: float) -> float:
+    return math.log(p / (1.0 - p))
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    resolution: float = 0.05
+    # log-odds per observation: a hit p = 0.7, a pass p = 0.4 (gmapping / OctoMap's usual values)
+    l_occ: float = 0.85
+    l_free: float = -0.4
+    l_min: float = -2.0           # clamping (OctoMap's 0.12 / 0.97): the map can still change
+    l_max: float = 3.5
+    occupied_thresh: float = 0.65  # map_server's trinary thresholds
+    free_thresh: float = 0.196
+    max_range: float = 9.5        # m: returns at or past this are not used
+    hit_depth: float = 0.025      # m: a return marks the point this far behind the surface
+    grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
+    # scan matching
+    sigma: float = 0.05           # m, the fine likelihood field
+    sigma_coarse: float = 0.10    # m, the coarse search's field (wider: a coarse candidate is off by up to half a step)
+    linear_window: float = 0.25   # m, +- around the prediction
+    angular_window: float = math.radians(6.0)
+    angular_step: float = math.radians(1.0)
+    refine_iterations: int = 8    # ICP steps after the coarse search
+    icp_reject: float = 0.08      # m: ICP pairs further apart are outliers
+    beam_stride: int = 2          # every n-th beam for matching
+    min_points: int = 30
+    min_occupied: int = 40        # occupied cells in the map before matching is attempted
+    min_score: float = 0.35       # mean fine-field value at the best pose, else the prediction stands
+    field_every: int = 3          # scans: the likelihood field catches up with the map at most this often
+    spread_gain: float = 40.0     # k of the covariance weights exp(k (s - s_best))
+    unmatched_growth: float = 0.05  # std (m, and rad per m) added per metre driven without a match
+
+    @property
+    def l_occ_thresh(self) -> float:
+        return logit(self.occupied_thresh)
+
+    @property
+    def l_free_thresh(self) -> float:
+        return logit(self.free_thresh)
+
+
+# ---------------------------------------------------------------------------- 2-D poses
+def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """a * b: the pose b (given in frame a) in a's parent frame."""
+    ax, ay, at = a
+    c, s = math.cos(at), math.sin(at)
+    return ax + c * b[0] - s * b[1], ay + s * b[0] + c * b[1], wrap(at + b[2])
+
+
+def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
+    ax, ay, at = a
+    c, s = math.cos(at), math.sin(at)
+    return -c * ax - s * ay, s * ax - c * ay, wrap(-at)
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+# ---------------------------------------------------------------------------- ray tracing
+def trace_cells(r0: np.ndarray, c0: np.ndarray, r1: np.ndarray, c1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cells of the integer DDA from (r0, c0) to (r1, c1), per beam, the end cell excluded and
+    the start cell included (Bresenham's set: along the major axis one cell per step, the minor
+    coordinate rounded half up). All beams at once: (rows, cols) concatenated beam after beam."""
+    r0, c0, r1, c1 = (np.asarray(a, np.int64).ravel() for a in (r0, c0, r1, c1))
+    dr, dc = r1 - r0, c1 - c0
+    n = np.maximum(np.abs(dr), np.abs(dc))  # steps per beam (cells before the end cell)
+    total = int(n.sum())
+    if total == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    beam = np.repeat(np.arange(len(n)), n)
+    start = np.cumsum(n) - n
+    k = np.arange(total) - start[beam]
+    t = k / n[beam]
+    rows = r0[beam] + np.floor(t * dr[beam] + 0.5).astype(np.int64)
+    cols = c0[beam] + np.floor(t * dc[beam] + 0.5).astype(np.int64)
+    return rows, cols
+
+
+# ---------------------------------------------------------------------------- the grid
+class LogOddsGrid:
+    """Log-odds occupancy on a lattice of ``resolution`` (cell (r, c) covers x in
+    [ox + c res, ox + (c+1) res), row 0 the lowest y, as common.grid); grows as needed."""
+
+    def __init__(self, cfg: MapperConfig = MapperConfig(), center: tuple[float, float] = (0.0, 0.0),
+                 size: float = 4.0) -> None:
+        self.cfg = cfg
+        res = cfg.resolution
+        n = int(math.ceil(size / res))
+        self.origin = (math.floor(center[0] / res - n / 2) * res, math.floor(center[1] / res - n / 2) * res)
+        self.L = np.zeros((n, n), np.float32)
+        # per cell: the sum of the hit points (x, y) and their count, so a cell's obstacle point is
+        # where its hits were, not its centre (the matcher's refinement aligns to these)
+        self.hits = np.zeros((n, n, 3), np.float32)
+        self.updates = 0  # scans integrated
+        self.shape_version = 0  # bumps when the grid grows (a field must be rebuilt)
+        # grid cells (r0, r1, c0, c1) whose occupied state changed since the field last caught up
+        self.dirty: tuple[int, int, int, int] | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.L.shape  # type: ignore[return-value]
+
+    def cell(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        res = self.cfg.resolution
+        return (np.floor((np.asarray(y, np.float64) - self.origin[1]) / res + 1e-9).astype(np.int64),
+                np.floor((np.asarray(x, np.float64) - self.origin[0]) / res + 1e-9).astype(np.int64))
+
+    def ensure(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
+        """Grow (whole cells, by at least grow_margin) until the box lies inside the grid."""
+        res, m = self.cfg.resolution, self.cfg.grow_margin
+        h, w = self.L.shape
+        ox, oy = self.origin
+        pad_l = int(math.ceil((ox - xmin) / res)) if xmin < ox else 0
+        pad_b = int(math.ceil((oy - ymin) / res)) if ymin < oy else 0
+        pad_r = int(math.ceil((xmax - (ox + w * res)) / res)) if xmax >= ox + w * res else 0
+        pad_t = int(math.ceil((ymax - (oy + h * res)) / res)) if ymax >= oy + h * res else 0
+        if not (pad_l or pad_b or pad_r or pad_t):
+            return
+        extra = int(math.ceil(m / res))
+        pad_l, pad_b, pad_r, pad_t = (p + extra if p else 0 for p in (pad_l, pad_b, pad_r, pad_t))
+        self.L = np.pad(self.L, ((pad_b, pad_t), (pad_l, pad_r)))
+        self.hits = np.pad(self.hits, ((pad_b, pad_t), (pad_l, pad_r), (0, 0)))
+        self.origin = (ox - pad_l * res, oy - pad_b * res)
+        self.shape_version += 1
+        self.dirty = None
+
+    def integrate(self, pose: tuple[float, float, float], ranges: np.ndarray, angles: np.ndarray,
+                  range_min: float = 0.0) -> int:
+        """One scan from ``pose`` (x, y, theta; beam angles in the robot frame): hits marked, the
+        cells on the way freed, clamped. Returns the number of beams used."""
+        cfg = self.cfg
+        r = np.asarray(ranges, np.float64)
+        ok = np.isfinite(r) & (r < cfg.max_range) & (r >= range_min)
+        if not ok.any():
+            return 0
+        x, y, th = pose
+        a = th + np.asarray(angles, np.float64)[ok]
+        d = r[ok] + cfg.hit_depth
+        hx, hy = x + d * np.cos(a), y + d * np.sin(a)
+        self.ensure(min(hx.min(), x), min(hy.min(), y), max(hx.max(), x), max(hy.max(), y))
+        hr, hc = self.cell(hx, hy)
+        rr, rc = self.cell(x, y)
+        fr, fc = trace_cells(np.full_like(hr, rr), np.full_like(hc, rc), hr, hc)
+        # a window round the scan: the masks cost its size, not the map's
+        r_lo, r_hi = int(min(hr.min(), rr)), int(max(hr.max(), rr)) + 1
+        c_lo, c_hi = int(min(hc.min(), rc)), int(max(hc.max(), rc)) + 1
+        win = self.L[r_lo:r_hi, c_lo:c_hi]
+        free = np.zeros(win.shape, bool)
+        free[fr - r_lo, fc - c_lo] = True
+        hit = np.zeros(win.shape, bool)
+        hit[hr - r_lo, hc - c_lo] = True
+        free &= ~hit
+        thr = cfg.l_occ_thresh
+        was = win > thr
+        win[free] += cfg.l_free
+        win[hit] += cfg.l_occ
+        np.clip(win, cfg.l_min, cfg.l_max, out=win)
+        np.add.at(self.hits, (hr, hc), np.stack([hx, hy, np.ones_like(hx)], 1).astype(np.float32))
+        changed = np.nonzero(was != (win > thr))
+        if len(changed[0]):
+            box = (r_lo + int(changed[0].min()), r_lo + int(changed[0].max()) + 1,
+                   c_lo + int(changed[1].min()), c_lo + int(changed[1].max()) + 1)
+            d = self.dirty
+            self.dirty = box if d is None else (min(d[0], box[0]), max(d[1], box[1]), min(d[2], box[2]), max(d[3], box[3]))
+        self.updates += 1
+        return int(ok.sum())
+
+    def take_dirty(self) -> tuple[int, int, int, int] | None:
+        d, self.dirty = self.dirty, None
+        return d
+
+    # --- views -----------------------------------------------------------------------------
+    def hit_points(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """[k, 2] mean hit point of each occupied cell (or of the cells of ``mask``)."""
+        m = self.occupied() if mask is None else mask
+        h = self.hits[m]
+        n = np.maximum(h[:, 2:3], 1.0)
+        return (h[:, :2] / n).astype(np.float64)
+
+    def occupied(self) -> np.ndarray:
+        return self.L > self.cfg.l_occ_thresh
+
+    def free(self) -> np.ndarray:
+        return self.L < self.cfg.l_free_thresh
+
+    def trinary(self) -> np.ndarray:
+        data = np.full(self.L.shape, UNKNOWN, np.int8)
+        data[self.free()] = FREE
+        data[self.occupied()] = OCCUPIED
+        return data
+
+    def to_grid(self, crop: bool = True, margin: int = 2) -> GridMap:
+        """The trinary map as a GridMap, by default cropped to the known cells (+ margin)."""
+        data = self.trinary()
+        ox, oy = self.origin
+        if crop:
+            known = np.nonzero(data != UNKNOWN)
+            if len(known[0]):
+                r0 = max(int(known[0].min()) - margin, 0)
+                r1 = min(int(known[0].max()) + margin + 1, data.shape[0])
+                c0 = max(int(known[1].min()) - margin, 0)
+                c1 = min(int(known[1].max()) + margin + 1, data.shape[1])
+                data = data[r0:r1, c0:c1]
+                ox, oy = ox + c0 * self.cfg.resolution, oy + r0 * self.cfg.resolution
+        return GridMap(np.ascontiguousarray(data), self.cfg.resolution, (ox, oy))
+
+
+# ---------------------------------------------------------------------------- scan matching
+@dataclass(frozen=True)
+class Match:
+    pose: tuple[float, float, float]
+    cov: np.ndarray          # 3 x 3 (x, y, theta)
+    score: float             # mean fine-field value of the end points at ``pose`` (0..1)
+    matched: bool            # False: the prediction was kept (see min_score & co.)
+    n_points: int
+
+
+def _normals(tree: cKDTree, pts: np.ndarray, k: int = 7) -> np.ndarray:
+    """Unit normal of each map point: the least principal axis of its k nearest neighbours."""
+    k = min(k, len(pts))
+    _, j = tree.query(pts, k=k)
+    nb = pts[j] - pts[j].mean(axis=1, keepdims=True)
+    sxx = (nb[..., 0] ** 2).sum(1)
+    syy = (nb[..., 1] ** 2).sum(1)
+    sxy = (nb[..., 0] * nb[..., 1]).sum(1)
+    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy) + math.pi / 2  # the major axis + 90 degrees
+    return np.stack([np.cos(ang), np.sin(ang)], 1)
+
+
+class LikelihoodField:
+    """exp(-d^2 / 2 sigma^2) of the map's occupied cells, fine and coarse, padded by the search
+    window so that integer lookups never leave the array. ``update`` redoes only a window round the
+    cells whose occupancy changed: distances past ``reach`` cells leave the field at ~0, so the
+    window's distance transform needs only the occupancy within ``reach`` of it."""
+
+    def __init__(self, grid: LogOddsGrid) -> None:
+        cfg = grid.cfg
+        self.cfg = cfg
+        self.res = res = cfg.resolution
+        self.reach = int(math.ceil(4 * cfg.sigma_coarse / res)) + 1  # field(reach) < 4e-4
+        self.pad = int(math.ceil(cfg.linear_window / res)) + 4
+        p = self.pad
+        h, w = grid.shape
+        self.occ = np.zeros((h + 2 * p, w + 2 * p), bool)
+        self.coarse = np.zeros(self.occ.shape, np.float32)
+        self.pooled = np.zeros(self.occ.shape, np.float32)
+        self.fgg = np.zeros(self.occ.shape + (3,), np.float32)  # fine value, d/dx, d/dy (per metre)
+        self.origin = (grid.origin[0] - p * res, grid.origin[1] - p * res)
+        self.shape_version = grid.shape_version
+        self.n_occupied = 0
+        self.update(grid, (0, h, 0, w))
+
+    def update(self, grid: LogOddsGrid, box: tuple[int, int, int, int]) -> None:
+        """Recompute the field over the grid cells box = (r0, r1, c0, c1) (+ reach round them)."""
+        cfg, p, k = self.cfg, self.pad, self.reach
+        H, W = self.occ.shape
+        r0, r1, c0, c1 = box
+        self.occ[p + r0:p + r1, p + c0:p + c1] = grid.occupied()[r0:r1, c0:c1]
+        self.n_occupied = int(np.count_nonzero(self.occ))
+        self.tree = self.normals = None
+        if self.n_occupied >= 3:
+            pts = grid.hit_points()
+            self.tree = cKDTree(pts)
+            self.normals = _normals(self.tree, pts)
+        # output window O (padded coordinates), input window I = O + reach
+        o0, o1 = max(p + r0 - k, 0), min(p + r1 + k, H)
+        q0, q1 = max(p + c0 - k, 0), min(p + c1 + k, W)
+        i0, i1, j0, j1 = max(o0 - k, 0), min(o1 + k, H), max(q0 - k, 0), min(q1 + k, W)
+        occ = self.occ[i0:i1, j0:j1]
+        if occ.any():
+            d = ndimage.distance_transform_edt(~occ)[o0 - i0:o1 - i0, q0 - j0:q1 - j0] * self.res
+        else:
+            d = np.full((o1 - o0, q1 - q0), np.inf)
+        d2 = d * d
+        self.coarse[o0:o1, q0:q1] = np.exp(-d2 / (2 * cfg.sigma_coarse ** 2))
+        self.fgg[o0:o1, q0:q1, 0] = np.exp(-d2 / (2 * cfg.sigma ** 2))
+        # the gradient and the 3 x 3 pooled bound read one cell round: redo them one cell wider
+        g0, g1, h0, h1 = max(o0 - 1, 0), min(o1 + 1, H), max(q0 - 1, 0), min(q1 + 1, W)
+        fine = self.fgg[g0:g1, h0:h1, 0]
+        if fine.shape[0] > 1 and fine.shape[1] > 1:
+            gy, gx = np.gradient(fine, self.res)
+            self.fgg[g0:g1, h0:h1, 1], self.fgg[g0:g1, h0:h1, 2] = gx, gy
+        self.pooled[g0:g1, h0:h1] = ndimage.maximum_filter(self.coarse[max(g0 - 1, 0):g1 + 1, max(h0 - 1, 0):h1 + 1],
+                                                           size=3, mode="constant")[g0 - max(g0 - 1, 0):g1 - max(g0 - 1, 0),
+                                                                                     h0 - max(h0 - 1, 0):h1 - max(h0 - 1, 0)]
+
+    def _corners(self, x: np.ndarray, y: np.ndarray):
+        H, W = self.coarse.shape
+        u = (x - self.origin[0]) * (1.0 / self.res) - 0.5
+        v = (y - self.origin[1]) * (1.0 / self.res) - 0.5
+        # points past the padding (far off the map) read its border, where the field is ~0
+        u = np.minimum(np.maximum(u, 0.0), W - 1.001)
+        v = np.minimum(np.maximum(v, 0.0), H - 1.001)
+        c0, r0 = u.astype(np.int64), v.astype(np.int64)
+        return r0, c0, u - c0, v - r0
+
+    def value(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The fine field, bilinear between cell centres."""
+        r0, c0, fu, fv = self._corners(x, y)
+        a = self.fgg[..., 0]
+        return ((a[r0, c0] * (1 - fu) + a[r0, c0 + 1] * fu) * (1 - fv)
+                + (a[r0 + 1, c0] * (1 - fu) + a[r0 + 1, c0 + 1] * fu) * fv)
+
+    def bilinear(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fine field value and gradient at world points (cell centres are the samples)."""
+        r0, c0, fu, fv = self._corners(x, y)
+        F = self.fgg
+        fu, fv = fu[:, None], fv[:, None]
+        out = (F[r0, c0] * (1 - fu) + F[r0, c0 + 1] * fu) * (1 - fv) + (F[r0 + 1, c0] * (1 - fu) + F[r0 + 1, c0 + 1] * fu) * fv
+        return out[:, 0], out[:, 1], out[:, 2]
+
+
+class ScanMatcher:
+    """Coarse search by branch and bound over the lattice (whole cells x angular steps), then
+    point-to-line ICP on the mean hit points; the covariance from the score spread round the best."""
+
+    def __init__(self, cfg: MapperConfig = MapperConfig()) -> None:
+        self.cfg = cfg
+        self.k = int(round(cfg.linear_window / cfg.resolution))
+        na = int(round(cfg.angular_window / cfg.angular_step))
+        self._dth = np.arange(-na, na + 1) * cfg.angular_step
+        # blocks of B x B cells: the bound of a block is the score on the B x B max-pooled field
+        self.B = 3
+        centres = np.arange(-self.k + 1, self.k, self.B)
+        if centres[-1] + 1 < self.k:
+            centres = np.append(centres, centres[-1] + self.B)
+        br, bc = np.meshgrid(centres, centres, indexing="ij")
+        self._blk_r, self._blk_c = br.ravel(), bc.ravel()
+        d = np.arange(-1, 2)
+        ir, ic = np.meshgrid(d, d, indexing="ij")
+        self._in_r, self._in_c = ir.ravel(), ic.ravel()
+        s = np.arange(-2, 3)
+        sr, sc = np.meshgrid(s, s, indexing="ij")
+        self._sp_r, self._sp_c = sr.ravel(), sc.ravel()
+        self._lam = 0.5
+        self.evaluated = 0  # candidates scored at full resolution in the last match (for tests / bench)
+
+    def _cells(self, fieldmap: LikelihoodField, pose, px, py, dth):
+        """Flat indices [n_theta, n] of the points' cells (the padded field) for each angle; points
+        off the map go to a corner cell of the padding (a zero of the field)."""
+        x0, y0, th0 = pose
+        H, W = fieldmap.coarse.shape
+        th = th0 + dth
+        c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+        col = np.floor((x0 + c * px - s * py - fieldmap.origin[0]) / fieldmap.res).astype(np.int64)
+        row = np.floor((y0 + s * px + c * py - fieldmap.origin[1]) / fieldmap.res).astype(np.int64)
+        m = self.k + 2
+        inside = (row >= m) & (row < H - m) & (col >= m) & (col < W - m)
+        return np.where(inside, row * W + col, m * W + m), th
+
+    def match(self, fieldmap: LikelihoodField, pose: tuple[float, float, float], points: np.ndarray) -> Match:
+        """Best pose near ``pose`` for the scan's end points ``points`` ([n, 2], robot frame)."""
+        cfg = self.cfg
+        n = len(points)
+        self.evaluated = 0
+        if n < cfg.min_points or fieldmap.n_occupied < cfg.min_occupied:
+            return Match(pose, np.zeros((3, 3)), 0.0, False, n)
+        x0, y0, _ = pose
+        res = fieldmap.res
+        W = fieldmap.coarse.shape[1]
+        px, py = points[:, 0], points[:, 1]
+        flat, th = self._cells(fieldmap, pose, px, py, self._dth)
+        coarse, pooled = fieldmap.coarse.ravel(), fieldmap.pooled.ravel()
+        # bounds of every (angle, block); then blocks in bound order until none can beat the best
+        boff = self._blk_r * W + self._blk_c
+        bounds = np.stack([pooled[f[:, None] + boff[None, :]].mean(axis=0) for f in flat])
+        order = np.argsort(bounds, axis=None)[::-1]
+        inner = self._in_r * W + self._in_c
+        best_s, best = -1.0, (0, 0, 0)
+        for idx in order[:64]:
+            i, j = divmod(int(idx), bounds.shape[1])
+            if bounds[i, j] <= best_s:
+                break
+            sc = coarse[flat[i][:, None] + (boff[j] + inner)[None, :]].mean(axis=0)
+            self.evaluated += len(inner)
+            m = int(np.argmax(sc))
+            if sc[m] > best_s:
+                best_s, best = float(sc[m]), (i, int(self._blk_r[j] + self._in_r[m]), int(self._blk_c[j] + self._in_c[m]))
+        i, dr, dc = best
+        bx, by, bth = x0 + dc * res, y0 + dr * res, float(th[i])
+        cov = self._spread(fieldmap, (bx, by, bth), px, py, best_s)
+        est, s_ref = self._refine(fieldmap, np.array([bx, by, bth]), px, py)
+        if s_ref < cfg.min_score:
+            return Match(pose, cov, s_ref, False, n)
+        return Match((float(est[0]), float(est[1]), wrap(float(est[2]))), cov, s_ref, True, n)
+
+    def _spread(self, fieldmap: LikelihoodField, best, px, py, best_s: float) -> np.ndarray:
+        """Weighted covariance of the lattice candidates round the best (+-2 cells, +-2 steps),
+        weights exp(k (s - s_best)), plus the lattice's own quantisation."""
+        cfg = self.cfg
+        res = fieldmap.res
+        W = fieldmap.coarse.shape[1]
+        dth = np.arange(-2, 3) * cfg.angular_step
+        flat, _ = self._cells(fieldmap, best, px, py, dth)
+        off = self._sp_r * W + self._sp_c
+        coarse = fieldmap.coarse.ravel()
+        sc = np.stack([coarse[f[:, None] + off[None, :]].mean(axis=0) for f in flat]).astype(np.float64)
+        wgt = np.exp(cfg.spread_gain * (sc - max(best_s, float(sc.max()))))
+        wgt /= wgt.sum()
+        D = np.stack([np.broadcast_to(self._sp_c[None, :] * res, sc.shape).ravel(),
+                      np.broadcast_to(self._sp_r[None, :] * res, sc.shape).ravel(),
+                      np.broadcast_to(dth[:, None], sc.shape).ravel()])
+        mean = D @ wgt.ravel()
+        D = D - mean[:, None]
+        cov = (D * wgt.ravel()) @ D.T
+        return cov + np.diag([res ** 2 / 12, res ** 2 / 12, cfg.angular_step ** 2 / 12])
+
+    def _refine(self, fieldmap: LikelihoodField, est: np.ndarray, px, py) -> tuple[np.ndarray, float]:
+        """Point-to-point ICP (closed form, Kabsch in 2-D) of the end points against the map's
+        mean hit points (a scipy KD-tree), pairs further than ``icp_reject`` dropped, from the best
+        coarse candidate. Kept only when it raises the fine field's mean value."""
+        cfg = self.cfg
+
+        def score(e) -> float:
+            c, s = math.cos(e[2]), math.sin(e[2])
+            return float(fieldmap.value(e[0] + c * px - s * py, e[1] + s * px + c * py).mean())
+
+        start = est.copy()
+        s0 = score(start)
+        tree = fieldmap.tree
+        if tree is None:
+            return start, s0
+        pts = np.stack([px, py], 1)
+        normals = fieldmap.normals
+        for _ in range(cfg.refine_iterations):
+            c, s = math.cos(est[2]), math.sin(est[2])
+            q = pts @ np.array([[c, s], [-s, c]]) + est[:2]
+            d, j = tree.query(q, distance_upper_bound=cfg.icp_reject)
+            ok = np.isfinite(d)
+            if ok.sum() < cfg.min_points:
+                break
+            a, b, nrm = q[ok], tree.data[j[ok]], normals[j[ok]]
+            # point-to-line, linearised in the rotation about the pose: r = n . (a + dth x (a - p) + t - b)
+            rel = a - est[:2]
+            Jt = nrm[:, 0] * -rel[:, 1] + nrm[:, 1] * rel[:, 0]
+            J = np.stack([nrm[:, 0], nrm[:, 1], Jt], 1)
+            r = (nrm * (a - b)).sum(1)
+            H = J.T @ J + np.diag([1e-6, 1e-6, 1e-6]) * len(r)
+            step = -np.linalg.solve(H, J.T @ r)
+            est = est + step
+            if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-4:
+                break
+        s1 = score(est)
+        return (est, s1) if s1 >= s0 - 0.02 else (start, s0)
+
+
+# ---------------------------------------------------------------------------- the mapper
+@dataclass(frozen=True)
+class Estimate:
+    """The corrected pose of one scan (what the node publishes as a PoseEstimate)."""
+
+    stamp: float
+    x: float
+    y: float
+    theta: float
+    cov: np.ndarray
+    matched: bool
+    score: float
+
+
+@dataclass
+class Timing:
+    """Per-scan seconds of the last update (the benchmark reads them)."""
+
+    match: float = 0.0
+    integrate: float = 0.0
+    fields: float = 0.0
+
+
+@dataclass
+class Mapper:
+    """Scans + odometry in, the map and the corrected pose out (see the module docstring)."""
+
+    cfg: MapperConfig = field(default_factory=MapperConfig)
+    match_scans: bool = True  # False: map at the odometry pose (a baseline, and for tests)
+
+    def __post_init__(self) -> None:
+        self.grid: LogOddsGrid | None = None
+        self.matcher = ScanMatcher(self.cfg)
+        self.correction = (0.0, 0.0, 0.0)  # T: map <- odom
+        self._field: LikelihoodField | None = None
+        self._since_field = 0
+        self._unmatched = 0.0  # m driven since the last trusted match
+        self._last_pred: tuple[float, float, float] | None = None
+        self.last: Estimate | None = None
+        self.timing = Timing()
+        self.n_matched = 0
+        self.n_scans = 0
+
+    def reset(self) -> None:
+        self.__post_init__()
+
+    def pose_of(self, odom: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The corrected pose of an odometry pose (between scans: the latest correction)."""
+        return compose(self.correction, odom)
+
+    def points(self, ranges: np.ndarray, angles: np.ndarray, range_min: float = 0.0) -> np.ndarray:
+        """End points (robot frame, hit_depth behind the surface) of the beams used for matching."""
+        s = self.cfg.beam_stride
+        r = np.asarray(ranges, np.float64)[::s]
+        a = np.asarray(angles, np.float64)[::s]
+        ok = np.isfinite(r) & (r < self.cfg.max_range) & (r >= range_min)
+        d = r[ok] + self.cfg.hit_depth
+        return np.stack([d * np.cos(a[ok]), d * np.sin(a[ok])], 1)
+
+    def update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
+               angles: np.ndarray, range_min: float = 0.0) -> Estimate:
+        import time
+
+        cfg = self.cfg
+        pred = self.pose_of(odom)
+        if self.grid is None:
+            self.grid = LogOddsGrid(cfg, (odom[0], odom[1]))
+        moved = math.hypot(pred[0] - self._last_pred[0], pred[1] - self._last_pred[1]) if self._last_pred else 0.0
+        t0 = time.perf_counter()
+        m: Match | None = None
+        if self.match_scans and self.grid.updates > 0:
+            self._since_field += 1
+            if self._field is None or self._field.shape_version != self.grid.shape_version:
+                self.grid.take_dirty()
+                self._field = LikelihoodField(self.grid)
+                self._since_field = 0
+            elif self.grid.dirty is not None and self._since_field >= cfg.field_every:
+                self._field.update(self.grid, self.grid.take_dirty())
+                self._since_field = 0
+            t1 = time.perf_counter()
+            self.timing.fields = t1 - t0
+            m = self.matcher.match(self._field, pred, self.points(ranges, angles, range_min))
+        else:
+            self.timing.fields = 0.0
+        t2 = time.perf_counter()
+        self.timing.match = t2 - t0
+        if m is not None and m.matched:
+            est, cov = m.pose, m.cov
+            self._unmatched = 0.0
+            self.n_matched += 1
+        else:
+            self._unmatched += moved
+            g = cfg.unmatched_growth * self._unmatched
+            base = m.cov if m is not None and m.cov.any() else np.diag([(cfg.resolution / 2) ** 2] * 2 +
+                                                                          [(cfg.angular_step / 2) ** 2])
+            est, cov = pred, base + np.diag([g * g, g * g, g * g])
+        self.correction = compose(est, inverse(odom))
+        self.grid.integrate(est, ranges, angles, range_min)
+        self.timing.integrate = time.perf_counter() - t2
+        self._last_pred = est
+        self.n_scans += 1
+        self.last = Estimate(stamp, est[0], est[1], est[2], np.asarray(cov, np.float64),
+                             bool(m is not None and m.matched), float(m.score) if m is not None else 0.0)
+        return self.last
+
+    def map(self, crop: bool = True) -> GridMap | None:
+        return None if self.grid is None else self.grid.to_grid(crop)

@@ -1,0 +1,240 @@
+"""The mapper's core: log-odds updates, ray-traced free space, scan matching, drift correction."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.grid import FREE, OCCUPIED, UNKNOWN
+from services.mapper.core import (
+    LikelihoodField,
+    LogOddsGrid,
+    Mapper,
+    MapperConfig,
+    ScanMatcher,
+    compose,
+    inverse,
+    trace_cells,
+)
+
+ANGLES = -math.pi / 2 + math.pi / 360 / 2 + np.arange(360) * math.pi / 360  # the sim's 180 deg lidar
+# a 6 x 4 m room (walls' inner faces) with two boxes: (xmin, ymin, xmax, ymax)
+ROOM = (-3.0, -2.0, 3.0, 2.0)
+BOXES = ((0.5, 0.4, 1.3, 1.0), (-1.6, -1.4, -1.0, -0.6))
+
+
+def cast(pose, angles=ANGLES, room=ROOM, boxes=BOXES) -> np.ndarray:
+    """Exact ranges from pose to the room's inner walls and the boxes (slab method)."""
+    x, y, th = pose
+    a = th + angles
+    dx, dy = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(dx > 0, (room[2] - x) / dx, (room[0] - x) / dx)
+        ty = np.where(dy > 0, (room[3] - y) / dy, (room[1] - y) / dy)
+        t = np.minimum(np.where(np.isfinite(tx) & (tx > 0), tx, np.inf), np.where(np.isfinite(ty) & (ty > 0), ty, np.inf))
+        for x0, y0, x1, y1 in boxes:
+            t1x, t2x = (x0 - x) / dx, (x1 - x) / dx
+            t1y, t2y = (y0 - y) / dy, (y1 - y) / dy
+            tmin = np.maximum(np.minimum(t1x, t2x), np.minimum(t1y, t2y))
+            tmax = np.minimum(np.maximum(t1x, t2x), np.maximum(t1y, t2y))
+            hit = (tmax >= tmin) & (tmin > 0)
+            t = np.where(hit & (tmin < t), tmin, t)
+    return t
+
+
+# ---------------------------------------------------------------------------- log-odds
+def test_log_odds_update_hand_computed():
+    cfg = MapperConfig(l_occ=0.85, l_free=-0.4, l_min=-2.0, l_max=3.5)
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
+    # one beam straight along +x from the centre of cell (r, c) of (0.025, 0.025): 1.0 m -> the end
+    # point 1.025 + 0.025 = 1.05 lies in column of x in [1.05, 1.10)
+    pose = (0.025, 0.025, 0.0)
+    g.integrate(pose, np.array([1.0]), np.array([0.0]))
+    r, c0 = g.cell(0.025, 0.025)
+    _, c_hit = g.cell(1.075, 0.025)
+    row = g.L[int(r)]
+    assert row[int(c_hit)] == pytest.approx(0.85)
+    assert np.allclose(row[int(c0):int(c_hit)], -0.4)  # the robot's cell up to the one before the hit
+    assert row[int(c_hit) + 1] == 0.0 and row[int(c0) - 1] == 0.0  # beyond the hit / behind: untouched
+    # a second and third scan: hit 0.85 * 3 = 2.55; free -0.4 * 3 = -1.2
+    for _ in range(2):
+        g.integrate(pose, np.array([1.0]), np.array([0.0]))
+    assert g.L[int(r), int(c_hit)] == pytest.approx(2.55)
+    assert g.L[int(r), int(c0)] == pytest.approx(-1.2)
+    # clamped: after 10 scans the hit sits at l_max, the free cells at l_min
+    for _ in range(7):
+        g.integrate(pose, np.array([1.0]), np.array([0.0]))
+    assert g.L[int(r), int(c_hit)] == pytest.approx(3.5)
+    assert g.L[int(r), int(c0)] == pytest.approx(-2.0)
+    # trinary with map_server's thresholds: p > 0.65 occupied, p < 0.196 free (L < -1.41)
+    t = g.trinary()
+    assert t[int(r), int(c_hit)] == OCCUPIED and t[int(r), int(c0)] == FREE and t[0, 0] == UNKNOWN
+    # a clamped occupied cell becomes free again after enough passes: 3.5 - 0.4 k < -1.41 -> k = 13
+    g2 = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
+    g2.L[int(r), int(c_hit)] = 3.5
+    for k in range(13):
+        g2.integrate(pose, np.array([2.0]), np.array([0.0]))  # passes through the old hit
+    assert g2.L[int(r), int(c_hit)] == pytest.approx(3.5 - 13 * 0.4)
+    assert g2.trinary()[int(r), int(c_hit)] == FREE
+
+
+def test_log_odds_one_update_per_cell_per_scan_and_hits_win():
+    cfg = MapperConfig()
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
+    pose = (0.025, 0.025, 0.0)
+    # two nearly equal beams cross the same cells: each cell is freed once, not twice; the second
+    # beam's end lies on the first beam's way: it is a hit there, not also freed
+    g.integrate(pose, np.array([1.0, 0.5]), np.array([0.0, 0.0]))
+    r, c0 = g.cell(*pose[:2])
+    _, c_short = g.cell(0.025 + 0.525, 0.025)
+    _, c_long = g.cell(0.025 + 1.025, 0.025)
+    row = g.L[int(r)]
+    assert row[int(c_short)] == pytest.approx(cfg.l_occ)
+    assert row[int(c_long)] == pytest.approx(cfg.l_occ)
+    assert np.allclose(row[int(c0):int(c_short)], cfg.l_free)
+    assert np.allclose(row[int(c_short) + 1:int(c_long)], cfg.l_free)
+
+
+def test_no_return_says_nothing():
+    g = LogOddsGrid(MapperConfig(), center=(0.0, 0.0), size=4.0)
+    g.integrate((0.0, 0.0, 0.0), np.array([np.inf, np.nan, 20.0]), np.array([0.0, 0.5, 1.0]))
+    assert not g.L.any()
+
+
+# ---------------------------------------------------------------------------- ray tracing
+def test_ray_traced_cells_of_a_known_beam():
+    # from cell (0, 0) to (2, 5): Bresenham's cells, the end excluded
+    rows, cols = trace_cells(np.array([0]), np.array([0]), np.array([2]), np.array([5]))
+    assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 1), (1, 2), (1, 3), (2, 4)]
+    # steep, negative: (0, 0) -> (-4, 1)
+    rows, cols = trace_cells(np.array([0]), np.array([0]), np.array([-4]), np.array([1]))
+    assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (-1, 0), (-2, 1), (-3, 1)]
+    # several beams at once, concatenated; a zero-length beam gives nothing
+    rows, cols = trace_cells(np.array([0, 3, 1]), np.array([0, 3, 1]), np.array([0, 3, 1]), np.array([3, 3, -1]))
+    assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 1), (0, 2), (1, 1), (1, 0)]
+
+
+def test_free_space_of_a_diagonal_beam_in_the_grid():
+    cfg = MapperConfig(hit_depth=0.0)
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=2.0)
+    # from the centre of a cell, 45 degrees, to the centre of the cell 4 up and 4 right
+    x0, y0 = g.origin[0] + 10.5 * 0.05, g.origin[1] + 10.5 * 0.05
+    g.integrate((x0, y0, 0.0), np.array([4 * 0.05 * math.sqrt(2)]), np.array([math.pi / 4]))
+    freed = set(zip(*np.nonzero(g.L < 0)))
+    assert freed == {(10, 10), (11, 11), (12, 12), (13, 13)}
+    assert set(zip(*np.nonzero(g.L > 0))) == {(14, 14)}
+
+
+def test_grid_grows_on_the_lattice_and_keeps_what_it_had():
+    cfg = MapperConfig()
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=2.0)
+    g.integrate((0.0, 0.0, 0.0), np.array([0.5]), np.array([0.0]))
+    before = g.to_grid(crop=True)
+    g.integrate((0.0, 0.0, 0.0), np.array([5.0]), np.array([math.pi / 2]))  # 5 m up: past the edge
+    h, w = g.shape
+    assert g.origin[1] + h * cfg.resolution > 5.0
+    for v in g.origin:
+        assert abs(v / cfg.resolution - round(v / cfg.resolution)) < 1e-6
+    r, c = g.cell(0.53, 0.0)
+    assert g.L[int(r), int(c)] > 0  # the first hit survived the growth
+    assert before.data.max() == OCCUPIED
+
+
+# ---------------------------------------------------------------------------- scan matching
+def room_map(poses, cfg=MapperConfig()) -> LogOddsGrid:
+    g = LogOddsGrid(cfg, center=(0.0, 0.0))
+    for p in poses:
+        for _ in range(5):
+            g.integrate(p, cast(p), ANGLES)
+    return g
+
+
+def test_room_map_has_walls_where_they_are():
+    g = room_map([(0.0, 0.0, 0.0), (0.0, 0.0, math.pi), (-2.0, 1.0, -math.pi / 2)])
+    grid = g.to_grid(crop=False)
+    # the inner face of the right wall at x = 3.0: the cell [3.0, 3.05) is occupied, [2.95, 3.0) free
+    r, c = grid.world_to_cell(3.025, 0.0)
+    assert grid.data[int(r), int(c)] == OCCUPIED
+    r, c = grid.world_to_cell(2.975, 0.0)
+    assert grid.data[int(r), int(c)] == FREE
+
+
+@pytest.mark.parametrize("offset", [(0.15, 0.0, 4.0), (-0.1, 0.12, -4.0), (0.0, -0.15, 2.5)])
+def test_scan_matching_recovers_a_known_offset(offset):
+    cfg = MapperConfig()
+    g = room_map([(0.0, 0.0, 0.0), (0.0, 0.0, math.pi), (0.0, 0.0, math.pi / 2), (0.0, 0.0, -math.pi / 2)], cfg)
+    field_ = LikelihoodField(g)
+    truth = (0.3, -0.2, math.radians(20.0))
+    rng = np.random.default_rng(3)
+    ranges = cast(truth) + rng.normal(0.0, 0.01, len(ANGLES))  # the sim's lidar noise
+    mp = Mapper(cfg)
+    pts = mp.points(ranges, ANGLES)
+    guess = (truth[0] + offset[0], truth[1] + offset[1], truth[2] + math.radians(offset[2]))
+    m = ScanMatcher(cfg).match(field_, guess, pts)
+    assert m.matched and m.score > 0.6
+    assert math.hypot(m.pose[0] - truth[0], m.pose[1] - truth[1]) < 0.02
+    assert abs(m.pose[2] - truth[2]) < math.radians(0.5)
+    assert m.cov.shape == (3, 3) and np.allclose(m.cov, m.cov.T)
+    assert np.all(np.linalg.eigvalsh(m.cov) > 0) and math.sqrt(m.cov[0, 0]) < 0.1
+
+
+def test_covariance_is_larger_along_a_corridor():
+    """In a long corridor the scan pins the pose across it, not along it: the spread shows it."""
+    cfg = MapperConfig()
+    room = (-20.0, -0.8, 20.0, 0.8)
+    g = LogOddsGrid(cfg, center=(0.0, 0.0))
+    for th in (0.0, math.pi):
+        for _ in range(3):
+            ranges = cast((0.0, 0.0, th), room=room, boxes=())
+            ranges[ranges > cfg.max_range] = np.inf
+            g.integrate((0.0, 0.0, th), ranges, ANGLES)
+    ranges = cast((0.0, 0.0, 0.0), room=room, boxes=())
+    ranges[ranges > cfg.max_range] = np.inf
+    m = ScanMatcher(cfg).match(LikelihoodField(g), (0.0, 0.0, 0.0), Mapper(cfg).points(ranges, ANGLES))
+    assert m.cov[0, 0] > 4 * m.cov[1, 1]
+
+
+def test_an_empty_map_or_too_few_points_keep_the_prediction():
+    cfg = MapperConfig()
+    g = LogOddsGrid(cfg)
+    m = ScanMatcher(cfg).match(LikelihoodField(g), (1.0, 2.0, 0.3), np.ones((100, 2)))
+    assert not m.matched and m.pose == (1.0, 2.0, 0.3)
+    g = room_map([(0.0, 0.0, 0.0)])
+    m = ScanMatcher(cfg).match(LikelihoodField(g), (1.0, 2.0, 0.3), np.ones((5, 2)))
+    assert not m.matched
+
+
+# ---------------------------------------------------------------------------- drift correction
+def test_pose_algebra():
+    a, b = (1.0, 2.0, 0.7), (-0.3, 0.5, -1.2)
+    ab = compose(a, b)
+    back = compose(inverse(a), ab)
+    assert np.allclose(back, b)
+    assert np.allclose(compose(a, inverse(a)), (0.0, 0.0, 0.0), atol=1e-12)
+
+
+def test_mapper_takes_the_drift_out_of_the_odometry():
+    """A scripted drive in the room with odometry whose heading drifts 0.5 deg/s and speed reads 2 %
+    long: the mapper's pose stays on the truth while the odometry walks off."""
+    cfg = MapperConfig()
+    mp = Mapper(cfg)
+    rng = np.random.default_rng(0)
+    truth = (1.0, -1.6, 0.0)  # a circle of radius 0.8 round (1.0, -0.8), clear of the boxes
+    odom = truth
+    dt, drift = 0.1, math.radians(0.5)
+    errs, odom_errs = [], []
+    for k in range(300):  # 30 s, one and a bit loops
+        v, w = 0.2, 0.25
+        nx = compose(truth, (v * dt, 0.0, w * dt))
+        ranges = cast(nx) + rng.normal(0.0, 0.01, len(ANGLES))
+        odom = compose(odom, (v * 1.02 * dt, 0.0, (w + drift) * dt))
+        truth = nx
+        est = mp.update(k * dt, odom, ranges, ANGLES)
+        errs.append(math.hypot(est.x - truth[0], est.y - truth[1]))
+        odom_errs.append(math.hypot(odom[0] - truth[0], odom[1] - truth[1]))
+        assert est.cov.shape == (3, 3)
+    assert max(errs) < 0.05, max(errs)
+    assert odom_errs[-1] > 0.1  # the odometry alone did drift
+    assert mp.n_matched > 250
