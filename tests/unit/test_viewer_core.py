@@ -234,3 +234,11 @@ def test_the_shipped_layout_opens_on_the_3d_panel_with_every_topic():
     assert set(first["config"]["transforms"]) == {"r0/odom", "r0/base_link"}  # the tf tree's frames
     two = json.loads(lay.layout_json(("r0", "r1")))
     assert set(core.all_topics(["r0", "r1"])) - {core.TF_TOPIC} <= lay.topics_of(two)
+
+
+def test_robot_of_names_the_robot_of_per_robot_keys_only():
+    from common.keys import Keys, robot_of
+
+    k = Keys("agv", "r7")
+    assert [robot_of(x) for x in (k.odom, k.laser_scan, k.goal, k.nav_status, k.waypoints)] == ["r7"] * 5
+    assert [robot_of(x) for x in (k.map, k.policy("sac"), k.experience("oddpg", "a0"), "agv/r7/unknown")] == [None] * 4
