@@ -1,9 +1,9 @@
 """`agv view`'s node: the stack over zenoh in, a Foxglove WebSocket server (foxglove-sdk) out.
 
-Subscriptions cover every robot of the namespace (the key patterns of common.keys.KeyPatterns): scans
-and odometry best-effort latest-wins, plans, goals and NavStatus reliable, the map fetched when late.
-The transport's subscriber threads only decode and hand over: a sensor sample replaces the one still
-waiting for its key (latest wins), everything else queues (bounded; an overflow is counted as dropped).
+Subscriptions cover every robot of the namespace (the key patterns of common.keys.KeyPatterns), the
+map fetched when late. The transport's subscriber threads only decode and hand over: a scan or an
+odometry sample replaces the one of the same key still waiting (latest wins per key, so one robot's
+never displaces another's), everything else queues (bounded; an overflow is counted as dropped).
 One worker thread runs :class:`services.viewer.core.ViewerCore` and logs its messages on the SDK's
 channels, one per Foxglove topic, made when the topic first has a message. A message the conversion
 cannot take is counted as rejected on its key and dropped; the view goes on.
@@ -63,8 +63,10 @@ class ViewerNode:
         p = KeyPatterns(ns)
         n = self.node
         n.subscribe(p.map, OccupancyGrid, self._reliable, QoS.COMMAND, fetch_latest=True)
-        n.subscribe(p.odom, Odometry, self._sensor, QoS.SENSOR)
-        n.subscribe(p.laser_scan, LaserScan, self._sensor, QoS.SENSOR)
+        # a FIFO, not the sensor ring of one: these patterns match every robot's key, and a ring would
+        # let one robot's sample overwrite another's; latest-wins is per key, in _sensor
+        n.subscribe(p.odom, Odometry, self._sensor, QoS.COMMAND)
+        n.subscribe(p.laser_scan, LaserScan, self._sensor, QoS.COMMAND)
         n.subscribe(p.waypoints, Path, self._reliable, QoS.COMMAND, fetch_latest=True)
         n.subscribe(p.goal, Goal, self._reliable, QoS.COMMAND)
         n.subscribe(p.nav_status, NavStatus, self._reliable, QoS.COMMAND)
