@@ -79,6 +79,11 @@ class Keys:
         and mapping checks, never read by a controller, planner or mapper (DESIGN.md section 7)."""
         return self._r("ground_truth")
 
+    @property
+    def pose(self) -> str:
+        """The mapper's / localiser's corrected pose (a PoseEstimate, map frame)."""
+        return self._r("pose")
+
     # namespace-wide topics
     @property
     def map(self) -> str:
@@ -148,6 +153,7 @@ class KeyPatterns:
     odom = property(lambda self: self._r("odom"))
     laser_scan = property(lambda self: self._r("laser_scan"))
     ground_truth = property(lambda self: self._r("ground_truth"))
+    pose = property(lambda self: self._r("pose"))
     cmd_vel = property(lambda self: self._r("cmd_vel"))
     goal = property(lambda self: self._r("goal"))
     waypoints = property(lambda self: self._r("waypoints"))
@@ -181,6 +187,7 @@ _ROBOT_LEAVES: dict[str, type[m.Message]] = {
     "waypoints": m.Path,
     "replan": m.Replan,
     "nav_status": m.NavStatus,
+    "pose": m.PoseEstimate,
 }
 _NS_BRANCHES: dict[str, type[m.Message]] = {
     "experience": m.ExperienceBatch,

@@ -159,6 +159,23 @@ class Replan(Message):
     obstacles: np.ndarray = array("<f4", 2, cols=2, optional=True)
 
 
+@dataclass(frozen=True, eq=False)
+class PoseEstimate(Message):
+    """The mapper's (or a localiser's) corrected pose, in the map frame, with its covariance over
+    (x, y, theta) (m^2, m rad, rad^2), as ROS's PoseWithCovarianceStamped keeps the planar part."""
+
+    TYPE: ClassVar[str] = "PoseEstimate"
+    stamp: float
+    x: float
+    y: float
+    theta: float
+    cov: np.ndarray = array("<f4", 2, cols=3)
+
+    def __post_init__(self) -> None:
+        if np.shape(self.cov) != (3, 3):
+            raise ValueError(f"PoseEstimate cov must be 3 x 3, got shape {np.shape(self.cov)}")
+
+
 NAV_STATES = ("idle", "planning", "driving", "reached", "failed")
 
 
@@ -274,5 +291,6 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     PolicyWeights,
     ResetRequest,
     ExperienceAck,
+    PoseEstimate,
 )
 BY_TYPE: dict[str, type[Message]] = {m.TYPE: m for m in ALL_MESSAGES}

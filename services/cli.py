@@ -18,6 +18,7 @@ _SERVICE_CLIS = (
     "services.sim.world_cli",
     "services.global_planner.cli",
     "services.local_controller.cli",
+    "services.mapper.cli",
     "services.trainer.cli",
     "services.trainer.dist_cli",
     "services.recorder.cli",

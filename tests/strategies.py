@@ -64,6 +64,9 @@ def experience_batches(draw):
 def message_strategy(cls: type[m.Message]):
     if cls is m.ExperienceBatch:
         return experience_batches()
+    if cls is m.PoseEstimate:
+        return st.builds(cls, stamp=finite, x=finite, y=finite, theta=finite,
+                         cov=arrays(np.dtype("<f4"), 2, 3, True, shape=(3, 3)))
     return st.builds(cls, **{f.name: field_strategy(f) for f in dataclasses.fields(cls)})
 
 

@@ -35,6 +35,7 @@ def one_of_each() -> list[tuple[str, m.Message]]:
         ("agv/policy/oddpg", m.PolicyWeights("oddpg", 2, "safetensors", b"\x00\x01weights")),
         ("agv/r0/sim/reset", m.ResetRequest(5)),
         ("agv/experience/oddpg/ack", m.ExperienceAck("oddpg", "a0", 12345, 4, "trainer-1")),
+        ("agv/r0/pose", m.PoseEstimate(1.5, 0.5, -0.25, 0.1, np.eye(3, dtype="<f4") * 0.01)),
     ]
 
 
@@ -118,7 +119,7 @@ def test_read_filters_keys(tmp_path):
     rec.close()
     assert {r.key for r in core.read_recording(str(path), ["agv/r0/*"])} == {
         "agv/r0/odom", "agv/r0/laser_scan", "agv/r0/cmd_vel", "agv/r0/goal", "agv/r0/waypoints",
-        "agv/r0/replan", "agv/r0/nav_status"}
+        "agv/r0/replan", "agv/r0/nav_status", "agv/r0/pose"}
 
 
 class FakeClock:
