@@ -15,7 +15,7 @@ topic                  schema                     from
 ``/map``               foxglove.Grid              OccupancyGrid (one int8 field ``occupancy``)
 ``/tf``                foxglove.FrameTransforms   Odometry: map -> {r}/odom (identity: the stack's
                                                   odometry is in the map frame), {r}/odom -> {r}/base_link
-``/{r}/pose``          foxglove.PoseInFrame       Odometry, in ``map``
+``/{r}/odom``          foxglove.PoseInFrame       Odometry, in ``map``
 ``/{r}/scan``          foxglove.LaserScan         LaserScan, in ``{r}/base_link`` (no return: 0 m)
 ``/{r}/plan``          foxglove.PosesInFrame      Path (each pose heads to the next point)
 ``/{r}/waypoint``      foxglove.SceneUpdate       the Path point NavStatus.waypoint_index names (sphere)
@@ -49,7 +49,7 @@ from common.messages import BY_TYPE, Goal, LaserScan, Message, NavStatus, Occupa
 WORLD_FRAME = "map"
 MAP_TOPIC = "/map"
 TF_TOPIC = "/tf"
-ROBOT_TOPICS = ("pose", "scan", "plan", "waypoint", "goal", "movers", "nav_status")
+ROBOT_TOPICS = ("odom", "scan", "plan", "waypoint", "goal", "movers", "nav_status")
 PROTOBUF, JSON = "protobuf", "json"
 PREDICTION_HORIZON = 4.5  # s of a mover's predicted path (the controller's MoverShield looks this far)
 PREDICTION_STEP = 0.5     # s between its points
@@ -322,7 +322,7 @@ class ViewerCore:
         k = r.keys
         if key == k.odom and isinstance(msg, Odometry):
             r.odom = msg
-            return [Out(robot_topic(name, "pose"), pose_in_frame(msg, ns)), Out(TF_TOPIC, transforms(msg, name, ns))]
+            return [Out(robot_topic(name, "odom"), pose_in_frame(msg, ns)), Out(TF_TOPIC, transforms(msg, name, ns))]
         if key == k.laser_scan and isinstance(msg, LaserScan):
             out = [Out(robot_topic(name, "scan"), laser_scan(msg, name, ns))]
             if r.tracker is not None and r.odom is not None:  # every scan: tracks come and go

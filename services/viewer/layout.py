@@ -26,7 +26,7 @@ def _topic_settings(robot: str) -> dict[str, fl.BaseRendererTopicSettings]:
     return {
         t("scan"): fl.BaseRendererLaserScanTopicSettings(visible=True, point_size=4.0, color_mode="flat",
                                                          flat_color="#ff3030"),
-        t("pose"): fl.BaseRendererPoseTopicSettings(visible=True, type="arrow", color="#2080ff"),
+        t("odom"): fl.BaseRendererPoseTopicSettings(visible=True, type="arrow", color="#2080ff"),
         t("plan"): fl.BaseRendererPosesTopicSettings(visible=True, type="line", line_width=0.04),
         t("waypoint"): fl.BaseRendererSceneUpdateTopicSettings(visible=True),
         t("goal"): fl.BaseRendererPoseTopicSettings(visible=True, type="arrow", color="#ff2060"),

@@ -69,7 +69,7 @@ def test_a_malformed_message_is_counted_and_dropped_and_the_view_goes_on(net, ke
         wait(lambda n=n: view.node.stats.get(keys.odom).rejected >= n, what=f"{n} rejected")
     pub.put(codec.encode(m.Odometry(1.0, 0.5, 0.5, 0.0, 0.0, 0.0)))
     pub1.put(codec.encode(m.Odometry(1.0, -0.5, 0.5, 0.0, 0.0, 0.0)))
-    wait(lambda: view.published.get("/r0/pose") and view.published.get("/r1/pose"), what="both robots' poses")
+    wait(lambda: view.published.get("/r0/odom") and view.published.get("/r1/odom"), what="both robots' poses")
     assert view.published["/tf"] >= 2 and view._worker.is_alive()
 
 

@@ -114,7 +114,7 @@ def test_a_foxglove_client_decodes_every_channel_of_a_lockstep_stack(rendezvous,
             client = Client(ws)
             pub, next_goal = None, 0.0
             while time.monotonic() < deadline:
-                if pub is None and client.decoded.get(f"/{r}/pose"):
+                if pub is None and client.decoded.get(f"/{r}/odom"):
                     # the viewer hears the stack: now a goal, for the plan, waypoint, goal and NavStatus
                     session = open_session(ZenohOptions(connect=(rendezvous,)))
                     pub = Publisher(session, keys.goal, m.Goal, QoS.COMMAND)
@@ -131,7 +131,7 @@ def test_a_foxglove_client_decodes_every_channel_of_a_lockstep_stack(rendezvous,
         assert not missing, f"never advertised or decoded: {missing}; log tail:\n" + "".join(lines[-30:])
         assert adv == {
             "/map": "foxglove.Grid", "/tf": "foxglove.FrameTransforms", f"/{r}/scan": "foxglove.LaserScan",
-            f"/{r}/pose": "foxglove.PoseInFrame", f"/{r}/plan": "foxglove.PosesInFrame",
+            f"/{r}/odom": "foxglove.PoseInFrame", f"/{r}/plan": "foxglove.PosesInFrame",
             f"/{r}/waypoint": "foxglove.SceneUpdate", f"/{r}/goal": "foxglove.PoseInFrame",
             f"/{r}/movers": "foxglove.SceneUpdate", f"/{r}/nav_status": "NavStatus"}
         # what was decoded is what the stack says

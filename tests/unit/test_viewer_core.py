@@ -58,7 +58,7 @@ def test_odometry_is_a_pose_and_the_tf_tree_map_odom_base_link():
     o = m.Odometry(2.0, 1.5, -0.5, 0.3, 0.2, 0.0)
     view = core.ViewerCore("agv")
     outs = view.feed("agv/r0/odom", o, T)
-    assert [x.topic for x in outs] == ["/r0/pose", "/tf"]
+    assert [x.topic for x in outs] == ["/r0/odom", "/tf"]
     pose, name, _ = decoded(outs[0])
     assert name == "foxglove.PoseInFrame" and pose.frame_id == "map"
     assert (pose.pose.position.x, pose.pose.position.y) == (1.5, -0.5) and yaw(pose.pose.orientation) == pytest.approx(0.3)
@@ -159,7 +159,7 @@ def test_a_late_subscriber_gets_the_map_and_latched_topics_again_not_the_streams
     view.feed("agv/r0/goal", m.Goal(1.0, "g1", 1.0, 1.0), T)
     view.feed("agv/r0/odom", m.Odometry(1.0, 0.0, 0.0, 0.0, 0.0, 0.0), T)
     assert view.replay_latest("/map").topic == "/map" and view.replay_latest("/r0/goal").topic == "/r0/goal"
-    assert view.replay_latest("/r0/pose") is None and view.replay_latest("/tf") is None
+    assert view.replay_latest("/r0/odom") is None and view.replay_latest("/tf") is None
     assert view.replay_latest("/r0/plan") is None  # nothing yet
 
 
@@ -186,7 +186,7 @@ def test_foxglove_export_is_the_views_conversion(tmp_path):
     rec.close()
     dst = tmp_path / "fox.mcap"
     counts = export_foxglove(str(src), str(dst))
-    assert counts["/tf"] == 1 and counts["/r0/pose"] == 1 and counts["/r0/scan"] == 1
+    assert counts["/tf"] == 1 and counts["/r0/odom"] == 1 and counts["/r0/scan"] == 1
     out = {}
     with open(dst, "rb") as f:
         for sch, ch, msg in make_reader(f).iter_messages():
@@ -194,7 +194,7 @@ def test_foxglove_export_is_the_views_conversion(tmp_path):
                              decoder(sch.name, sch.encoding, sch.data)(msg.data), msg.log_time, msg.publish_time,
                              sch.data)
     protobuf = {t: v[0] for t, v in out.items() if v[1] == "protobuf"}
-    assert protobuf == {"/map": "foxglove.Grid", "/r0/scan": "foxglove.LaserScan", "/r0/pose": "foxglove.PoseInFrame",
+    assert protobuf == {"/map": "foxglove.Grid", "/r0/scan": "foxglove.LaserScan", "/r0/odom": "foxglove.PoseInFrame",
                         "/tf": "foxglove.FrameTransforms", "/r0/plan": "foxglove.PosesInFrame",
                         "/r0/waypoint": "foxglove.SceneUpdate", "/r0/goal": "foxglove.PoseInFrame",
                         "/r0/movers": "foxglove.SceneUpdate"}
@@ -205,7 +205,7 @@ def test_foxglove_export_is_the_views_conversion(tmp_path):
     scan = out["/r0/scan"][3]
     assert list(scan.ranges) == [1.0, 0.0, 2.0] and scan.frame_id == "r0/base_link"
     assert scan.end_angle == pytest.approx(math.pi / 2)
-    pose = out["/r0/pose"]
+    pose = out["/r0/odom"]
     assert (pose[3].pose.position.x, pose[3].pose.position.y) == (0.5, -0.5)
     assert pose[4] == 1_000_000_000 and pose[5] == 1_250_000_000  # log time = receive, publish = sim stamp
     assert list(np.frombuffer(out["/map"][3].data, "<i1")) == [0, 100, -1, 0, 0, 100]
