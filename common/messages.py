@@ -87,15 +87,17 @@ class LaserScan(Message):
 # who decided a command (Twist v2): the controller's own "actor" (a learned policy), "pid" or "planner"
 # (a classical local planner, DWA); "override": the waypoint follower changed the controller's command
 # (safety stop, braking cap, spin recovery, mover shield); "follower": the follower's own stop (no path,
-# blocked, reached); "": not said (a v1 sender, teleop, a watchdog stop)
-TWIST_SOURCES = ("", "actor", "pid", "planner", "override", "follower")
+# blocked, reached); "teleop": a person at `agv teleop` (added in v3: the sim prefers these while they
+# come, services/sim/mux.py); "": not said (a v1 sender, a watchdog stop)
+TWIST_SOURCES = ("", "actor", "pid", "planner", "override", "follower", "teleop")
 
 
 @dataclass(frozen=True, eq=False)
 class Twist(Message):
     TYPE: ClassVar[str] = "Twist"
-    VERSION: ClassVar[int] = 2
-    READS: ClassVar[frozenset[int]] = frozenset({1, 2})
+    # v3 adds the source "teleop" (no new field); a v3 reader reads v1 (no source) and v2 as they were
+    VERSION: ClassVar[int] = 3
+    READS: ClassVar[frozenset[int]] = frozenset({1, 2, 3})
     stamp: float
     v: float
     w: float

@@ -136,13 +136,18 @@ def test_mutated_valid_payloads_raise_only_decode_error(msg, data):
         pass
 
 
-def test_a_v2_reader_accepts_v1_twists_and_checks_the_field_v2_added():
+def test_a_v3_reader_accepts_v1_and_v2_twists_and_checks_the_field_v2_added():
     # a v1 sender (another client, an old recording) has no ``source``: it reads as "" (not said)
     v1 = {"_type": "Twist", "_v": 1, "stamp": 1.0, "v": 0.2, "w": -0.1, "seq": 7}
     assert codec.decode(pack(v1), m.Twist) == m.Twist(1.0, 0.2, -0.1, 7, source="")
     d = raw(m.Twist(1.0, 0.2, -0.1, 7, source="pid"))
-    assert d["_v"] == 2 and d["source"] == "pid"
+    assert d["_v"] == 3 and d["source"] == "pid"
     assert codec.decode(pack(d), m.Twist).source == "pid"
+    assert codec.decode(pack({**d, "_v": 2}), m.Twist).source == "pid"  # a v2 sender reads as it was
+    # v3 adds the source "teleop" (agv teleop), no field
+    assert codec.decode(pack(raw(m.Twist(1.0, 0.2, 0.0, source="teleop"))), m.Twist).source == "teleop"
+    with pytest.raises(codec.DecodeError, match="version 4"):
+        codec.decode(pack({**d, "_v": 4}), m.Twist)
     with pytest.raises(codec.DecodeError, match="lacks field 'source'"):  # v2 must carry it
         codec.decode(pack({**v1, "_v": 2}), m.Twist)
     with pytest.raises(codec.DecodeError, match="source"):
