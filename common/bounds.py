@@ -3,7 +3,8 @@
 The codec (common/codec.py) guarantees a message is well formed: right types, finite floats, arrays of
 the declared dtype under a size bound. It cannot know that a Goal at x = 1e18 is absurd: such a value
 is finite, and once it reaches the planner an index computation overflows and the service dies. So a
-node that *acts* on a message runs it through a check here first; a violation raises
+node that *acts* on a message (goals, maps, replans, paths, odometry, scans, velocity commands)
+runs it through a check here first; a violation raises
 :class:`BoundsError`, which is a :class:`~common.codec.DecodeError`, so every place that already
 counts and drops undecodable payloads (the per-key ``rejected`` counter, logged at most once a
 second) counts and drops these too. An ACL can be misconfigured: these checks hold regardless.
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.codec import MAX_ARRAY_ELEMENTS, DecodeError
-from common.messages import Goal, OccupancyGrid, Odometry, Path, Replan
+from common.messages import Goal, LaserScan, OccupancyGrid, Odometry, Path, Replan, Twist
 
 
 class BoundsError(DecodeError):
@@ -44,6 +45,17 @@ class Bounds:
     obstacle_pad: float = 10.0
     max_path_points: int = 100_000  # a plan on a 64 Mi-cell map is far shorter after its post-pass
     stamp_limit: float = 1e9  # s of sim time (31 years): a stamp beyond it is forged or corrupt
+    # a scan: 360 beams here, 2k on real 2D lidars; 100k beams is 400 kB, over any real sensor
+    max_beams: int = 100_000
+    max_range: float = 1e4  # m: range_max and every finite range (real 2D lidars reach 30-100 m)
+    # beam angles within one turn either side; the increment at least one turn over max_beams
+    max_angle: float = 2 * math.pi
+    min_angle_increment: float = 2 * math.pi / 100_000
+    # 100x the robot's limits (services/sim/core.py RobotConfig: 0.5 m/s, 1 rad/s): a command or an
+    # odometry beyond is forged; within, the sim clips a command to the robot's own limits
+    max_speed: float = 50.0  # m/s
+    max_turn: float = 100.0  # rad/s
+    max_heading: float = 1e6  # rad: a heading is wrapped or at least never wound up this far
 
 
 BOUNDS = Bounds()
@@ -109,9 +121,46 @@ def check_goal(msg: Goal, area: Area, b: Bounds = BOUNDS) -> None:
     _check_xy("Goal", msg.x, msg.y, area)
 
 
+def _check_velocity(kind: str, v: float, w: float, b: Bounds) -> None:
+    if not (abs(v) <= b.max_speed and abs(w) <= b.max_turn):
+        raise BoundsError(f"{kind} v={v:.6g} m/s, w={w:.6g} rad/s: beyond +-{b.max_speed:g} m/s, "
+                          f"+-{b.max_turn:g} rad/s")
+
+
 def check_odometry(msg: Odometry, area: Area, b: Bounds = BOUNDS) -> None:
     _check_stamp("Odometry", msg.stamp, b)
     _check_xy("Odometry", msg.x, msg.y, area)
+    if not abs(msg.theta) <= b.max_heading:
+        raise BoundsError(f"Odometry heading {msg.theta:.6g} rad is beyond +-{b.max_heading:g} rad")
+    _check_velocity("Odometry", msg.v, msg.w, b)
+
+
+def check_twist(msg: Twist, b: Bounds = BOUNDS) -> None:
+    """A velocity command: sane stamp and speeds (the sim then clips it to the robot's limits)."""
+    _check_stamp("Twist", msg.stamp, b)
+    _check_velocity("Twist", msg.v, msg.w, b)
+
+
+def check_scan(msg: LaserScan, b: Bounds = BOUNDS) -> None:
+    """A scan a node may act on: sane stamp, beam count, angles and ranges. Ranges may be inf or nan
+    (no return); every finite one, and range_max, within max_range."""
+    _check_stamp("LaserScan", msg.stamp, b)
+    n = len(msg.ranges)
+    if not 1 <= n <= b.max_beams:
+        raise BoundsError(f"LaserScan of {n} beams: need 1 to {b.max_beams}")
+    if not (abs(msg.angle_min) <= b.max_angle and abs(msg.angle_max) <= b.max_angle):
+        raise BoundsError(f"LaserScan angles [{msg.angle_min:.6g}, {msg.angle_max:.6g}] rad are beyond "
+                          f"+-{b.max_angle:.6g} rad")
+    if not b.min_angle_increment <= abs(msg.angle_increment) <= b.max_angle:
+        raise BoundsError(f"LaserScan angle_increment {msg.angle_increment:.6g} rad: need "
+                          f"{b.min_angle_increment:.3g} to {b.max_angle:.6g} rad in magnitude")
+    if not 0.0 <= msg.range_min <= msg.range_max <= b.max_range:
+        raise BoundsError(f"LaserScan range_min {msg.range_min:.6g}, range_max {msg.range_max:.6g} m: need "
+                          f"0 <= range_min <= range_max <= {b.max_range:g} m")
+    r = np.asarray(msg.ranges)
+    finite = r[np.isfinite(r)]
+    if finite.size and float(np.abs(finite).max()) > b.max_range:
+        raise BoundsError(f"LaserScan has finite ranges beyond {b.max_range:g} m")
 
 
 def check_points(kind: str, pts: np.ndarray, area: Area, max_n: int, pad: float = 0.0) -> None:

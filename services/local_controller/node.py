@@ -11,8 +11,10 @@ A thin adapter around :class:`follower.WaypointFollower`:
 - waypoints (Path) replace the current path; NavStatus and Replan are published as the core emits them.
 
 Defence in depth (common/bounds.py): odometry, paths and the sim's collision reports whose
-coordinates lie beyond +-1e4 m (the controller has no map), or a path over 100,000 points, are
-counted as rejected on their key and dropped before the follower sees them.
+coordinates lie beyond +-1e4 m (the controller has no map), odometry with absurd speeds, a path over
+100,000 points, and scans with an absurd stamp, beam count (over 100,000), angles or ranges (over
+1e4 m) are counted as rejected on their key and dropped before the follower sees them (a dropped
+scan is not answered).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from common.bounds import check_odometry, check_path, check_replan, default_area
+from common.bounds import check_odometry, check_path, check_replan, check_scan, default_area
 from common.keys import Keys
 from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
 from common.node import Node
@@ -70,7 +72,7 @@ class ControllerNode:
         self.node.subscribe(keys.waypoints, Path, self._on_path, QoS.COMMAND, fetch_latest=True,
                             check=lambda m: check_path(m, area))
         self.node.subscribe(keys.replan, Replan, self._on_replan, QoS.COMMAND, check=lambda m: check_replan(m, area))
-        self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR)
+        self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR, check=check_scan)
 
     # ---- handlers (subscriber worker threads, never zenoh's) ---------------------------------
     def _on_odom(self, msg: Odometry, key: str) -> None:

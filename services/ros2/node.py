@@ -29,6 +29,7 @@ import zenoh
 import zenoh.ext
 
 from common import rmw_zenoh as rz
+from common.bounds import check_odometry, check_scan, default_area
 from common.codec import DecodeError
 from common.keys import Keys
 from common.messages import Goal, LaserScan, Message, OccupancyGrid, Odometry, Path, Twist
@@ -111,8 +112,11 @@ class Ros2Bridge:
         # the stack side
         self._cmd_pub = self.node.publisher(keys.cmd_vel, Twist, QoS.COMMAND)
         self._goal_pub = self.node.publisher(keys.goal, Goal, QoS.COMMAND)
-        self.node.subscribe(keys.laser_scan, LaserScan, self._from_stack("laser_scan"), QoS.SENSOR)
-        self.node.subscribe(keys.odom, Odometry, self._from_stack("odom"), QoS.SENSOR)
+        # a hostile scan or odometry is not handed on to ROS 2 (common/bounds.py): counted and dropped
+        self.node.subscribe(keys.laser_scan, LaserScan, self._from_stack("laser_scan"), QoS.SENSOR,
+                            check=check_scan)
+        self.node.subscribe(keys.odom, Odometry, self._from_stack("odom"), QoS.SENSOR,
+                            check=lambda m: check_odometry(m, default_area()))
         self.node.subscribe(keys.waypoints, Path, self._from_stack("waypoints"), QoS.COMMAND)
         self.node.subscribe(keys.map, OccupancyGrid, self._from_stack("map"), QoS.COMMAND, fetch_latest=True)
         log.info("ros2 bridge: node %s%s%s on domain %d (zid %s); %s", self.namespace.rstrip("/"), "/", node_name,

@@ -15,8 +15,9 @@ a scan still unanswered after 0.25 s is re-published with the same seq, so a los
 quarter second, not the run (a lockstep controller should answer a repeated scan again).
 
 Defence in depth: a reset whose start or goal lies outside the world's bounds is counted as rejected
-on the reset key and answered with an error (common/bounds.py); cmd_vel is clipped to the robot's
-limits by the core. Each loop iteration is guarded (common/node.py): an exception is counted and
+on the reset key and answered with an error (common/bounds.py); a cmd_vel with an absurd stamp or
+speeds (beyond 100x the robot's limits) is counted as rejected and dropped, and the rest is clipped to
+the robot's limits by the core. Each loop iteration is guarded (common/node.py): an exception is counted and
 logged and the loop goes on, and each iteration beats the supervisor's heartbeat.
 """
 
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import codec
-from common.bounds import Area, check_xy
+from common.bounds import Area, check_twist, check_xy
 from common.keys import Keys
 from common.messages import LaserScan, OccupancyGrid, Odometry, Replan, ResetRequest, Twist
 from common.node import Node
@@ -46,6 +47,7 @@ from services.sim.core import (
     SimCore,
     SimRunner,
 )
+from services.sim.mux import TELEOP, CommandMux
 from services.sim.world import World
 
 log = logging.getLogger("agv.sim")
@@ -59,6 +61,7 @@ class SimNodeConfig:
     seed: int = 0
     duration: float = 0.0  # s of sim time to run, 0 = until stopped
     announce_period: float = 0.25  # wall s between re-publishing a scan lockstep still waits on
+    teleop_hold: float = 0.5  # wall s a teleop Twist holds its robot against other commands (mux.py)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -91,6 +94,7 @@ class SimNode:
         self.node = Node("sim", opts, Keys(ns, robots[0]))
         self.pending = _Pending()
         self.stale_cmds = 0
+        self.mux = CommandMux(cfg.teleop_hold)  # teleop takes over, then hands back (services/sim/mux.py)
         self.stats_period = self.node.stats_period
         self._next_stats = time.monotonic() + self.stats_period
         self._collided: set[str] = set()
@@ -202,7 +206,9 @@ class SimNode:
         for payload in raw:
             self.node.stats.received(key)
             try:
-                out.append(codec.decode(payload, Twist))
+                tw = codec.decode(payload, Twist)
+                check_twist(tw)  # absurd speeds or stamp: a BoundsError, counted and dropped
+                out.append(tw)
             except codec.DecodeError as e:
                 self.node.stats.rejected(key, e)  # counted, logged at most once a second
         return out
@@ -210,9 +216,11 @@ class SimNode:
     def _apply_commands(self) -> None:
         with self.pending.cond:
             cmds = {r: self._take_commands(r) for r in self.keys}
+        now = time.monotonic()
         for robot, tws in cmds.items():
-            if tws:
-                self.runner.command(robot, tws[-1].v, tws[-1].w)
+            use = [tw for tw in tws if self.mux.offer(robot, tw.source, tw.v, tw.w, now)]
+            if use:
+                self.runner.command(robot, use[-1].v, use[-1].w)
 
     def _log_stats(self) -> None:
         """Per-key counters every stats period of wall time (Node.spin does this for other services)."""
@@ -222,6 +230,8 @@ class SimNode:
             self.node.log_stats()
             if self.stale_cmds:
                 log.info("lockstep: %d cmd_vel ignored (seq answered no pending scan)", self.stale_cmds)
+            if self.mux.overridden:
+                log.info("teleop: %d cmd_vel of the controller overridden", self.mux.overridden)
 
     def _finished(self) -> bool:
         return self.node.stop_event.is_set() or (self.cfg.duration > 0 and self.core.t >= self.cfg.duration - 1e-9)
@@ -274,7 +284,9 @@ class SimNode:
         with self.pending.cond:
             for r in robots:
                 for tw in self._take_commands(r):
-                    if tw.seq == self.runner.seq[r]:
+                    if tw.source == TELEOP:  # not an answer: it replaces the answers while it holds
+                        self.mux.offer(r, tw.source, tw.v, tw.w, time.monotonic())
+                    elif tw.seq == self.runner.seq[r]:
                         got[r] = tw
                     else:  # an answer to an older scan (or a realtime controller): not this step's
                         self.stale_cmds += 1
@@ -284,7 +296,8 @@ class SimNode:
             else:
                 ready = len(got) == len(robots)
         if ready:
-            self._publish(self.runner.lockstep({r: (tw.v, tw.w) for r, tw in got.items()}))
+            now = time.monotonic()
+            self._publish(self.runner.lockstep({r: self.mux.select(r, (tw.v, tw.w), now) for r, tw in got.items()}))
             got.clear()
             last_announce = time.monotonic()
         self._log_stats()

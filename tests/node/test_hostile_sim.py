@@ -2,6 +2,8 @@
 
 - a reset whose start or goal lies outside the world is counted as rejected and answered with an
   error; the sim goes on and a sane reset still works;
+- a cmd_vel at absurd speeds (1e308, beyond 100x the robot's limits) or with an absurd stamp is counted
+  as rejected and dropped: the robot does not move, and a sane command still drives it;
 - a real process drives the robot at full speed and is SIGKILLed: the odometry shows the robot at
   rest (v = 0, w = 0) within 0.5 s of sim time after the last command it sent.
 """
@@ -18,8 +20,8 @@ import time
 import numpy as np
 import pytest
 
-from common.messages import Odometry, ResetRequest
-from common.transport import QueryError, request
+from common.messages import Odometry, ResetRequest, Twist
+from common.transport import Publisher, QueryError, request
 from services.sim.node import SimNodeConfig
 from tests.conftest import child_env
 from tests.node.test_sim_node import Running, client, collect, wait_for  # noqa: F401 (the fixture)
@@ -41,6 +43,32 @@ def test_resets_outside_the_world_are_counted_and_refused(client, keys, ns):  # 
     finally:
         sim.stop()
 
+
+
+def test_hostile_twists_are_counted_dropped_and_a_sane_one_still_drives(client, keys, ns):  # noqa: F811
+    sim = Running("empty", ["r0"], SimNodeConfig(clock="realtime", rtf=2.0), ns)
+    try:
+        sub, odoms, cond = collect(client, keys.odom, Odometry)
+        assert wait_for(cond, lambda: len(odoms) > 2)
+        pub = Publisher(client, keys.cmd_vel, Twist)
+        assert pub.wait_matched(10.0)
+        evil = [Twist(stamp=1.0, v=1e308, w=0.0), Twist(stamp=1.0, v=-1e308, w=0.0), Twist(stamp=1.0, v=0.0, w=1e308),
+                Twist(stamp=1.0, v=3e38, w=-3e38), Twist(stamp=1e300, v=0.3, w=0.0)]
+        for tw in evil:
+            pub.put(tw)
+        stats = sim.node.node.stats.get(keys.cmd_vel)
+        assert wait_for(cond, lambda: stats.rejected >= len(evil), timeout=10.0)
+        n = len(odoms)
+        assert wait_for(cond, lambda: len(odoms) > n + 5)  # a few ticks later
+        assert stats.rejected == len(evil)
+        assert all(m.v == 0.0 and m.w == 0.0 and (m.x, m.y) == (odoms[0].x, odoms[0].y) for m in odoms), \
+            "a hostile command moved the robot"
+        pub.put(Twist(stamp=1.0, v=0.5, w=0.0))
+        assert wait_for(cond, lambda: odoms[-1].v > 0.0)
+        assert sim.thread.is_alive() and sim.node.node.loop_errors == 0
+        sub.close()
+    finally:
+        sim.stop()
 
 DRIVER = textwrap.dedent("""
     import sys, time

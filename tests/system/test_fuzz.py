@@ -15,9 +15,6 @@ from bench.fuzz import FuzzConfig, run
 # latest-wins sensor streams (a ring of one, DESIGN.md section 3): a burst is mostly replaced before
 # the reader gets to it, uncounted, so only "some were counted and none acted on" can be asserted
 SENSOR_KEYS = {"odom", "laser_scan"}
-# valid messages no bound covers: Twists that answer no scan are ignored (and counted) by the lockstep
-# sim; scans with absurd values are answered by the controller (no crash, no bound to count them)
-UNBOUNDED_HOSTILE = {"cmd_vel", "laser_scan"}
 
 
 def test_malformed_and_hostile_traffic_is_counted_and_dropped_and_a_goal_is_still_reached():
@@ -35,13 +32,12 @@ def test_malformed_and_hostile_traffic_is_counted_and_dropped_and_a_goal_is_stil
             for svc, got in row[phase]["receivers"].items():
                 counted = got["rejected"] + got["dropped"]
                 where = f"{phase} on {key} at the {svc}: {got} of {sent}"
-                if phase == "hostile" and key in UNBOUNDED_HOSTILE:
-                    continue
                 if key in SENSOR_KEYS:
                     assert 0 < counted <= sent, where
                 else:
                     assert counted == sent, where  # reliable keys: every one counted
-    assert r["services"]["sim"]["stale_cmd_vel_ignored"] >= 100  # the hostile Twists were ignored
+    # absurd Twists, scans and odometry are bounded too (common/bounds.py): counted above, never acted on
+    assert {"twist_v=1e+308", "twist_w=-1e+308", "twist_stamp=1e300"} <= set(r["keys"]["cmd_vel"]["hostile_kinds"])
     assert r["keys"]["sim_reset"]["query_replies"]["ok_replies"] == 0  # no reset was done
 
     # the done-when messages were among them, and the planner counted every goal, replan, map

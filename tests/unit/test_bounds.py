@@ -17,12 +17,14 @@ from common.bounds import (
     check_odometry,
     check_path,
     check_replan,
+    check_scan,
+    check_twist,
     check_xy,
     default_area,
     pose_blocked,
 )
 from common.codec import DecodeError
-from common.messages import Goal, OccupancyGrid, Odometry, Path, Replan
+from common.messages import Goal, LaserScan, OccupancyGrid, Odometry, Path, Replan, Twist
 from services.sim.world import WorldError, parse_world
 from services.stack.metrics import ScenarioError, load_scenarios
 
@@ -164,3 +166,58 @@ def test_scenario_starts_and_goals_must_lie_in_the_world(tmp_path):
         load_scenarios(scenario(tmp_path, [0.0, 0.0], [1.0, 1.0], seed=-1))
     with pytest.raises(ScenarioError, match="world"):
         load_scenarios(scenario(tmp_path, [0.0, 0.0], [1.0, 1.0], world_name="no_such_world"))
+
+
+def scan(**kw) -> LaserScan:
+    base = dict(stamp=1.0, seq=3, angle_min=-1.5, angle_max=1.5, angle_increment=3.0 / 359, range_min=0.2,
+                range_max=10.0, ranges=np.full(360, 5.0, np.float32))
+    base.update(kw)
+    return LaserScan(**base)
+
+
+def test_a_sane_scan_passes_with_no_returns_and_a_clockwise_sweep():
+    r = np.full(360, 5.0, np.float32)
+    r[:10], r[10:20] = np.inf, np.nan  # no return
+    check_scan(scan(ranges=r))
+    check_scan(scan(angle_min=1.5, angle_max=-1.5, angle_increment=-3.0 / 359))
+    check_scan(scan(ranges=np.full(BOUNDS.max_beams, 5.0, np.float32), angle_increment=BOUNDS.min_angle_increment))
+    check_scan(scan(range_max=BOUNDS.max_range, ranges=np.full(360, BOUNDS.max_range, np.float32)))
+
+
+@pytest.mark.parametrize("kw, what", [
+    (dict(stamp=1e300), "stamp"), (dict(stamp=-1e10), "stamp"),
+    (dict(ranges=np.full(1_000_000, 5.0, np.float32)), "beams"), (dict(ranges=np.zeros(0, np.float32)), "beams"),
+    (dict(range_max=1e308), "range_max"), (dict(range_max=1e4 + 1), "range_max"),
+    (dict(range_min=-1.0), "range_min"), (dict(range_min=11.0), "range_min"),
+    (dict(angle_increment=0.0), "angle_increment"), (dict(angle_increment=1e-300), "angle_increment"),
+    (dict(angle_increment=1e3), "angle_increment"), (dict(angle_increment=-1e308), "angle_increment"),
+    (dict(angle_min=-1e18, angle_max=1e18), "angles"),
+    (dict(ranges=np.full(360, 3e38, np.float32)), "ranges"), (dict(ranges=np.full(360, -2e4, np.float32)), "ranges"),
+])
+def test_hostile_but_valid_scans_are_refused(kw, what):
+    with pytest.raises(BoundsError, match=what):
+        check_scan(scan(**kw))
+
+
+def test_odometry_speeds_and_heading_are_bounded():
+    check_odometry(Odometry(stamp=1.0, x=0.0, y=0.0, theta=-3.1, v=-0.2, w=1.0), default_area())
+    check_odometry(Odometry(stamp=1.0, x=0.0, y=0.0, theta=400.0, v=BOUNDS.max_speed, w=-BOUNDS.max_turn),
+                   default_area())
+    for v, w in ((1e308, 0.0), (0.0, -1e308), (50.01, 0.0), (0.0, 100.01)):
+        with pytest.raises(BoundsError, match="v="):
+            check_odometry(Odometry(stamp=1.0, x=0.0, y=0.0, theta=0.0, v=v, w=w), default_area())
+    with pytest.raises(BoundsError, match="heading"):
+        check_odometry(Odometry(stamp=1.0, x=0.0, y=0.0, theta=1e300, v=0.0, w=0.0), default_area())
+    for x in (1e18, -1e18):
+        with pytest.raises(BoundsError, match="outside"):
+            check_odometry(Odometry(stamp=1.0, x=x, y=0.0, theta=0.0, v=0.0, w=0.0), default_area())
+
+
+def test_twists_within_100x_the_robot_limits_pass_and_beyond_are_refused():
+    check_twist(Twist(stamp=1.0, v=0.5, w=-1.0))
+    check_twist(Twist(stamp=0.0, v=-50.0, w=100.0))  # absurd for the robot, but the sim clips it
+    for v, w in ((1e308, 0.0), (-1e308, 0.0), (0.0, 1e308), (3e38, 3e38), (50.5, 0.0)):
+        with pytest.raises(BoundsError, match="Twist v="):
+            check_twist(Twist(stamp=1.0, v=v, w=w))
+    with pytest.raises(BoundsError, match="stamp"):
+        check_twist(Twist(stamp=1e300, v=0.1, w=0.0))
