@@ -134,6 +134,20 @@ class Keys:
 
 
 ANY = "*"  # one key chunk of any value
+REPLAY_SUFFIX = "-replay"
+
+
+def replay_namespace(ns: str = DEFAULT_NS) -> str:
+    """Where ``agv replay --into`` republishes a recording of ``ns`` on a router with roles: the replay
+    role may put there only, so a recording never feeds a live stack's sensors or commands."""
+    return check_chunk(f"{check_chunk(ns, 'namespace')}{REPLAY_SUFFIX}", "namespace")
+
+
+def in_namespace(key: str, ns: str) -> str:
+    """``key`` (``{ns}/...``) moved to namespace ``ns``: its first chunk replaced."""
+    check_chunk(ns, "namespace")
+    _, sep, rest = key.partition("/")
+    return f"{ns}/{rest}" if sep else ns
 
 
 @dataclass(frozen=True)
@@ -168,6 +182,7 @@ class KeyPatterns:
     alive_all = property(lambda self: Keys(self.ns).alive_all)
     robot_alive_all = property(lambda self: Keys(self.ns).robot_alive_all)
     everything = property(lambda self: Keys(self.ns).everything)
+    replay_everything = property(lambda self: Keys(replay_namespace(self.ns)).everything)
 
     def alive(self, service: str) -> str:
         """Every liveliness token of ``service``: ``{ns}/alive/{service}/*``."""

@@ -200,6 +200,14 @@ def graph_keyexpr(domain_id: int) -> str:
     return f"{ADMIN_SPACE}/{int(domain_id)}/**"
 
 
+def domain_keyexprs(domain_id: int) -> tuple[str, ...]:
+    """Every key a ROS 2 domain's traffic uses: its topics (``<domain>/**``), what zenoh-ext's
+    advanced publishers and subscribers (transient local) add under a topic (``@adv`` is a verbatim
+    chunk, which ``**`` does not match) and its graph of liveliness tokens."""
+    d = int(domain_id)
+    return (f"{d}/**", f"{d}/**/@adv/**", graph_keyexpr(d))
+
+
 @dataclass(frozen=True)
 class TokenInfo:
     """A liveliness token taken apart (what rmw_zenoh's graph cache reads from it)."""

@@ -100,16 +100,27 @@ def replay(
     keys_expr: Annotated[list[str] | None, typer.Option("--keys", help="only keys matching these expressions")] = None,
     loop: Annotated[bool, typer.Option("--loop", help="start over at the end, until Ctrl-C")] = False,
     wait: Annotated[float, typer.Option(help="seconds to wait for subscribers before starting")] = 2.0,
+    into: Annotated[str | None, typer.Option(
+        "--into", help="republish under this namespace instead of the recorded one (on a router with "
+                       "roles, the replay role may put in '<ns>-replay' only: --into agv-replay)")] = None,
     zenoh: ZenohArgs = ZenohArgs(),
     allow_partial: AllowPartialOpt = False,
 ) -> None:
     """Republish a recording on its original keys with its original timing (scaled by --rate)."""
+    import dataclasses
+
+    from common.keys import check_chunk, in_namespace
     from services.recorder.core import RecordingError, read_recording_report
     from services.recorder.node import ReplayNode
 
     zenoh.setup_logging()
     if not (rate > 0 and rate < float("inf")):
         fail(f"--rate must be a positive number, not {rate}")
+    if into is not None:
+        try:
+            check_chunk(into, "--into namespace")
+        except ValueError as e:
+            fail(str(e))
     try:
         records, report = read_recording_report(path, keys_expr or ())
     except RecordingError as e:
@@ -117,6 +128,8 @@ def replay(
     _warn(report)
     if not records:
         fail(f"{path}: no messages" + (f" on {', '.join(keys_expr)}" if keys_expr else ""))
+    if into is not None:
+        records = [dataclasses.replace(r, key=in_namespace(r.key, into)) for r in records]
     span = (records[-1].log_time_ns - records[0].log_time_ns) / 1e9
     node = ReplayNode(records, zenoh.options(), zenoh.keys())
     try:

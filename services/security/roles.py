@@ -15,7 +15,15 @@ the router; ``egress``: from the router out to that client):
 - ``asks``: query (ingress) and receive the replies (egress);
 - ``never``: puts refused even inside a ``publishes`` pattern (an explicit deny wins in zenoh);
 - ``services``: the liveliness tokens it may declare (``{ns}/alive/{service}/*``, and
-  ``{ns}/*/alive/{service}/*`` for a service that serves a robot).
+  ``{ns}/*/alive/{service}/*`` for a service that serves a robot);
+- ``ros2``: the whole key space of one ROS 2 domain (common/rmw_zenoh.py ``domain_keyexprs``: its
+  topics, zenoh-ext's ``@adv`` keys under them and its ``@ros2_lv`` graph), every message both ways:
+  the bridge's ROS 2 side, and any rmw_zenoh node that logs in as ``ros2``.
+
+``agv replay`` republishes a recording; on this router it runs as ``replay`` with ``--into
+{ns}-replay`` (common/keys.py ``replay_namespace``), the one namespace it may put in (and answer
+latched queries in), so a recording never feeds a live stack's sensors or commands; a viewer may
+watch that namespace.
 
 Every role may also query and watch the liveliness tokens of its namespace (who is alive: `agv goal`
 and `agv topics` ask), and it learns which keys others subscribe to or answer inside the namespace
@@ -36,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common import rmw_zenoh as rz
 from common.keys import DEFAULT_NS, KeyPatterns
 from common.node import ROBOT_SERVICES
 
@@ -49,6 +58,7 @@ class Role:
     asks: tuple[str, ...] = ()
     never: tuple[str, ...] = ()
     services: tuple[str, ...] = ()
+    ros2: bool = False
 
 
 ROLES: dict[str, Role] = {
@@ -66,7 +76,12 @@ ROLES: dict[str, Role] = {
     "recorder": Role("agv record", reads=("everything",), asks=("map",), services=("recorder",)),
     "operator": Role("agv goal, teleop, the driver of agv eval --distributed", publishes=("goal", "cmd_vel"), reads=("everything",),
                      asks=("map", "waypoints", "policy", "sim_reset")),
-    "viewer": Role("agv topics, agv echo, dashboards", reads=("everything",), asks=("map", "waypoints", "policy")),
+    "viewer": Role("agv topics, agv echo, dashboards", reads=("everything", "replay_everything"),
+                   asks=("map", "waypoints", "policy", "replay_everything")),
+    "replay": Role("agv replay --into <ns>-replay", publishes=("replay_everything",), serves=("replay_everything",),
+                   services=("replay",)),
+    "ros2": Role("agv ros2 (the bridge; its ROS 2 side is the domain's keys)", publishes=("cmd_vel", "goal"),
+                 reads=("laser_scan", "odom", "waypoints", "map"), asks=("map",), services=("ros2",), ros2=True),
 }
 ROLE_NAMES = tuple(ROLES)
 
@@ -76,13 +91,19 @@ DEPLOY_CREDENTIALS = "/run/secrets/zenoh_credentials"
 PLACEHOLDER_PASSWORD = "CHANGE-ME"
 
 _LIVELINESS_READ = ("liveliness_query", "declare_liveliness_subscriber")
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                 "liveliness_query", "declare_liveliness_subscriber"]
+# zenoh's default is on: each local sender's 16 MiB pool stayed mapped in every session it reached,
+# after it left too (issue 16; common/transport.py has it off too)
+SHARED_MEMORY_OFF = {"enabled": False}
+ROS2_DOMAIN = 0  # ROS_DOMAIN_ID of the ros2 role's keys (rmw_zenoh's default)
 
 
 def _rule(rid: str, messages: list[str], flow: str, keys: list[str], permission: str = "allow") -> dict[str, Any]:
     return {"id": rid, "messages": messages, "flows": [flow], "permission": permission, "key_exprs": keys}
 
 
-def access_control(ns: str = DEFAULT_NS) -> dict[str, Any]:
+def access_control(ns: str = DEFAULT_NS, ros2_domain: int = ROS2_DOMAIN) -> dict[str, Any]:
     """The router's ``access_control`` block for namespace ``ns``: default deny, one subject per role
     (matched by user name), and for each role exactly the rules of its row in :data:`ROLES`."""
     p = KeyPatterns(ns)
@@ -93,7 +114,7 @@ def access_control(ns: str = DEFAULT_NS) -> dict[str, Any]:
     rules = [
         _rule("any-liveliness", list(_LIVELINESS_READ), "ingress", [p.alive_all, p.robot_alive_all]),
         _rule("any-declarations", ["declare_subscriber", "declare_queryable", "liveliness_token"], "egress",
-              [p.everything]),
+              [p.everything, p.replay_everything]),
     ]
     policies = []
     for name, role in ROLES.items():
@@ -115,6 +136,10 @@ def access_control(ns: str = DEFAULT_NS) -> dict[str, Any]:
             tokens = [t for s in role.services
                       for t in ((p.alive(s), p.robot_alive(s)) if s in ROBOT_SERVICES else (p.alive(s),))]
             own.append(_rule(f"{name}-alive", ["liveliness_token"], "ingress", tokens))
+        if role.ros2:
+            ros = list(rz.domain_keyexprs(ros2_domain))
+            own.append(_rule(f"{name}-ros2-in", _ALL_MESSAGES, "ingress", ros))
+            own.append(_rule(f"{name}-ros2-out", _ALL_MESSAGES, "egress", ros))
         rules += own
         policies.append({"id": name, "rules": ["any-liveliness", "any-declarations", *(r["id"] for r in own)],
                          "subjects": [name]})
@@ -134,7 +159,7 @@ def router_config(ns: str = DEFAULT_NS, listen: str = DEPLOY_LISTEN,
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
+        "transport": {"shared_memory": SHARED_MEMORY_OFF, "auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
         "access_control": access_control(ns),
     }
 
@@ -149,7 +174,7 @@ def client_config(role: str, connect: str = DEPLOY_CONNECT, password: str = PLAC
         "connect": {"endpoints": [connect], "timeout_ms": timeout_ms, "exit_on_failure": False,
                     "retry": {"period_init_ms": 500, "period_max_ms": 4000, "period_increase_factor": 2}},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": role, "password": password}}},
+        "transport": {"shared_memory": SHARED_MEMORY_OFF, "auth": {"usrpwd": {"user": role, "password": password}}},
     }
 
 
@@ -185,6 +210,7 @@ ROUTER_HEADER = [
     "Mount the users file (one user:password a line) read-only at the dictionary_file path; tests",
     "use deploy/zenoh/test-credentials.txt. Passwords travel in the clear over plain tcp: combine",
     "with TLS (router-tls.json5) off a single host. `agv up --secure` runs the same table on loopback.",
+    "zenoh's shared memory is off (each sender's 16 MiB pool stayed mapped in every session it reached).",
 ]
 
 
@@ -207,14 +233,17 @@ def markdown_table(ns: str = DEFAULT_NS) -> str:
     """The ACL as a table, one row per role (deploy/README.md holds it; a test compares)."""
     p = KeyPatterns(ns)
 
-    def cell(names: tuple[str, ...]) -> str:
-        return ", ".join(f"`{getattr(p, n)}`" for n in names) or "-"
+    def cell(names: tuple[str, ...], ros2: bool = False) -> str:
+        out = [f"`{getattr(p, n)}`" for n in names]
+        if ros2:
+            out.append("ROS 2 domain " + ", ".join(f"`{k}`" for k in rz.domain_keyexprs(ROS2_DOMAIN)))
+        return ", ".join(out) or "-"
 
     rows = ["| role (user) | who | publishes | subscribes to | answers queries on | may query | never |",
             "|---|---|---|---|---|---|---|"]
     for name, r in ROLES.items():
-        rows.append(f"| `{name}` | {r.does} | {cell(r.publishes)} | {cell(r.reads)} | {cell(r.serves)} | "
-                    f"{cell(r.asks)} | {cell(r.never)} |")
+        rows.append(f"| `{name}` | {r.does} | {cell(r.publishes, r.ros2)} | {cell(r.reads, r.ros2)} | "
+                    f"{cell(r.serves, r.ros2)} | {cell(r.asks, r.ros2)} | {cell(r.never)} |")
     return "\n".join(rows) + "\n"
 
 

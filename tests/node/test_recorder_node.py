@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 
 from common import codec
 from common import messages as m
+from common.keys import in_namespace, replay_namespace
 from common.transport import ZenohOptions, open_session
 from services.recorder import core
 from tests.conftest import child_env
@@ -100,6 +101,24 @@ def test_record_then_replay(rendezvous, keys, tmp_path):
     for key in pubs:
         assert [p for k, p in got if k == key] == [r.payload for r in back if r.key == key]
 
+    # --into: the same payloads under the replay namespace (the replay role's one namespace), none in ours
+    into = replay_namespace(keys.ns)
+    got.clear()
+    session = open_session(ZenohOptions(listen=(rendezvous,)))
+    try:
+        subs = [session.declare_subscriber(f"{ns}/**", on_sample) for ns in (keys.ns, into)]
+        res = subprocess.run([*AGV, "replay", str(out), "--rate", "50", "--ns", keys.ns, "--into", into, "--wait", "10"],
+                             env=child_env(rendezvous), capture_output=True, text=True, timeout=30)
+        assert res.returncode == 0, res.stderr
+        deadline = time.monotonic() + 5
+        while len(got) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        session.close()
+    assert sorted(got) == sorted((in_namespace(r.key, into), r.payload) for r in back)
+
     # --loop until SIGINT; meanwhile the replayed map answers queries like a latched topic
     session = open_session(ZenohOptions(listen=(rendezvous,)))
     got.clear()
@@ -151,6 +170,8 @@ def test_replay_bad_file_exits_2(tmp_path):
         res = subprocess.run([*AGV, "replay", path], capture_output=True, text=True, timeout=30)
         assert res.returncode == 2
         assert len(res.stderr.strip().splitlines()) == 1 and path in res.stderr
+    res = subprocess.run([*AGV, "replay", str(junk), "--into", "a/b"], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "--into" in res.stderr
     res = subprocess.run([*AGV, "export", str(junk), "--foxglove", str(tmp_path / "o.mcap")],
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.keys import KeyPatterns, Keys
+from common import rmw_zenoh as rz
+from common.keys import KeyPatterns, Keys, in_namespace, replay_namespace
 from services.security import roles
 
 ZCONF = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
@@ -21,8 +22,9 @@ def test_shipped_file_equals_the_generated_one(name):
         f"deploy/zenoh/{name} is stale: run python -m services.security.roles deploy/zenoh"
 
 
-def test_roles_are_the_issues_eight():
-    assert roles.ROLE_NAMES == ("sim", "planner", "controller", "trainer", "actor", "recorder", "operator", "viewer")
+def test_roles_are_the_issues_eight_and_replay_and_ros2():
+    assert roles.ROLE_NAMES == ("sim", "planner", "controller", "trainer", "actor", "recorder", "operator", "viewer",
+                                "replay", "ros2")
 
 
 def test_every_name_in_the_table_is_a_key_pattern():
@@ -38,6 +40,13 @@ def test_patterns_include_the_concrete_keys():
              (k.experience("sac", "a1"), p.experience), (k.experience_ack("sac"), p.experience_ack),
              (k.episodes("sac", "a1"), p.episodes), (k.policy("sac"), p.policy),
              (k.alive("sim", "1-ab"), p.alive("sim")), (k.robot_alive("sim", "1-ab"), p.robot_alive("sim"))]
+    # agv replay --into: a recorded key moved to the replay namespace
+    pairs.append((in_namespace(k.odom, replay_namespace("agv")), p.replay_everything))
+    # the ROS 2 side: a topic, an advanced publisher's key under it (the verbatim @adv chunk), a graph token
+    topic = rz.topic_keyexpr(0, "/map", "nav_msgs/msg/OccupancyGrid", "RIHS01_" + "0" * 64)
+    node = rz.NodeInfo(0, "ab12", 3, "agv_bridge")
+    pairs += [(topic, rz.domain_keyexprs(0)[0]), (f"{topic}/@adv/pub/ab12/7/_", rz.domain_keyexprs(0)[1]),
+              (rz.node_token(node), rz.domain_keyexprs(0)[2])]
     for key, pattern in pairs:
         assert zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key)), (pattern, key)
 
@@ -65,6 +74,16 @@ def test_who_may_publish_what():
     assert puts["actor"] == ({p.experience, p.episodes}, {p.experience_ack})
     assert puts["operator"][0] == {p.goal, p.cmd_vel}
     assert puts["recorder"] == puts["viewer"] == (set(), set())
+    # the replay puts only in its own namespace (agv replay --into agv-replay), which the viewer reads
+    assert puts["replay"] == ({"agv-replay/**"}, set()) and p.replay_everything == "agv-replay/**"
+    assert p.replay_everything in _allowed(acl, "viewer", "put", "egress")[0]
+    # the bridge: teleop and goals in, and anything on ROS 2 domain 0's keys, nothing else outside agv/**
+    ros = set(rz.domain_keyexprs(0))
+    assert puts["ros2"][0] == {p.cmd_vel, p.goal} | ros
+    for message in ("put", "declare_subscriber", "declare_queryable", "reply", "liveliness_token"):
+        assert ros <= _allowed(acl, "ros2", message, "ingress")[0], message
+    outside = {k for n in roles.ROLES if n != "ros2" for k in _allowed(acl, n, "put", "ingress")[0]}
+    assert all(k.startswith(("agv/", "agv-replay/")) for k in outside), outside
     # nobody but the sim answers reset, and only the operator may ask for one
     serves = {n for n in roles.ROLES if p.sim_reset in _allowed(acl, n, "reply", "ingress")[0]}
     asks = {n for n in roles.ROLES if p.sim_reset in _allowed(acl, n, "query", "ingress")[0]}
