@@ -24,6 +24,7 @@ _SERVICE_CLIS = (
     "services.recorder.cli",
     "services.ros2.cli",
     "services.viewer.cli",
+    "services.teleop.cli",
     "services.stack.cli",
     "services.stack.plan_cli",
     "services.stack.bench_cli",

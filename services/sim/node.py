@@ -1,7 +1,9 @@
 """The sim node: a thin zenoh adapter around :class:`SimRunner` (DESIGN.md sections 2-4).
 
 Per robot it publishes ``odom`` (20 Hz sim time) and ``laser_scan`` (10 Hz), both QoS.SENSOR,
-applies ``cmd_vel`` and answers ``sim/reset``; the namespace gets the latched ``map``. With odometry
+applies ``cmd_vel`` and answers ``sim/reset``; the namespace gets the latched ``map``. A Twist of
+source "teleop" (`agv teleop`) takes its robot over from the controller and hands it back
+``teleop_hold`` s after the last one (services/sim/mux.py). With odometry
 noise on (OdomNoiseConfig), ``odom`` drifts and ``ground_truth`` carries the true pose, one per odom.
 
 All pybullet work happens on the node's own loop thread: zenoh handlers only store the newest

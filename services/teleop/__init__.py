@@ -1,0 +1,1 @@
+"""`agv teleop`: drive a robot from the keyboard (as ROS's teleop_twist_keyboard)."""
