@@ -1,7 +1,8 @@
 """World files (DESIGN.md section 4): TOML -> a validated :class:`World`, and its occupancy grid.
 
-A world is given by name (a file shipped in ``services/sim/worlds/``), by path, or as a generated
-world ``gen:FAMILY[:seed=N][:key=value...]`` (``services/sim/procgen.py``). Every problem
+A world is given by name (a file shipped in ``services/sim/worlds/``), by path, as a generated
+world ``gen:FAMILY[:seed=N][:key=value...]`` (``services/sim/procgen.py``), or as a ROS map_server
+map, ``site.yaml`` (its occupied cells as boxes: ``services/sim/mapworld.py``). Every problem
 raises :class:`WorldError` whose message names the file, the entry and the problem, so the CLI can
 print it as one line.
 
@@ -281,6 +282,10 @@ def load_world(world: str | Path) -> World:
         from services.sim.procgen import load_gen  # imports this module: resolved at call time
 
         return load_gen(world)
+    if Path(str(world)).suffix.lower() in (".yaml", ".yml"):  # a map_server map (services/sim/mapworld.py)
+        from services.sim.mapworld import load_map_world
+
+        return load_map_world(world)
     path = resolve_world(world)
     source = str(path)
     try:
