@@ -27,6 +27,7 @@ _SERVICE_CLIS = (
     "services.teleop.cli",
     "services.stack.cli",
     "services.stack.plan_cli",
+    "services.stack.map_cli",
     "services.stack.bench_cli",
 )
 

@@ -21,8 +21,8 @@ the predicted pose scores each candidate by the mean of f at the scan's end poin
 coarse lattice (whole cells, 1 degree; integer lookups of a padded field), searched by branch and
 bound (a 3 x 3 max-pooled field bounds each block of candidates, blocks are opened best bound
 first until none can beat the best score found), then a point-to-line ICP refinement from the best
-candidate against each occupied cell's mean hit point (a scipy KD-tree; normals from each point's
-neighbours), which recovers what the 0.05 m / 1 degree lattice cannot. The covariance is the spread
+candidate against each occupied cell's mean hit point (pairs from the distance transform's nearest-
+cell indices; normals from the occupancy's structure tensor), which recovers what the 0.05 m / 1 degree lattice cannot. The covariance is the spread
 of the lattice scores round the best: candidates weighted by exp(k (s - s_best)) give a weighted
 covariance of their offsets, plus the lattice's own quantisation (step^2 / 12). A match with too
 few points, a map with too few occupied cells, or a best score under ``min_score`` is not trusted:
@@ -36,11 +36,12 @@ is taken out at every matched scan and the estimate between scans follows the od
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
 
@@ -106,22 +107,27 @@ def wrap(a: float) -> float:
 
 
 # ---------------------------------------------------------------------------- ray tracing
-def trace_cells(r0: np.ndarray, c0: np.ndarray, r1: np.ndarray, c1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The cells of the integer DDA from (r0, c0) to (r1, c1), per beam, the end cell excluded and
-    the start cell included (Bresenham's set: along the major axis one cell per step, the minor
-    coordinate rounded half up). All beams at once: (rows, cols) concatenated beam after beam."""
-    r0, c0, r1, c1 = (np.asarray(a, np.int64).ravel() for a in (r0, c0, r1, c1))
+def trace_cells(r0, c0, r1, c1) -> tuple[np.ndarray, np.ndarray]:
+    """The cells of the DDA along each beam from (r0, c0) to (r1, c1), in continuous cell
+    coordinates (cell (i, j) covers rows [i, i+1) and columns [j, j+1)): one sample per step along
+    the major axis, at k / n of the way for k = 0 .. n-1, n = ceil(major extent), each sample's
+    cell. Between cell centres (i + 0.5, j + 0.5) these are Bresenham's cells (the minor coordinate
+    rounded half up), the end cell excluded; from a point inside a cell the samples stay on the
+    true ray, so a beam that passes under an obstacle's edge does not free the edge's cells (a
+    centre-to-centre line may be half a cell off the ray). All beams at once: (rows, cols)
+    concatenated beam after beam."""
+    r0, c0, r1, c1 = (np.asarray(a, np.float64).ravel() for a in (r0, c0, r1, c1))
     dr, dc = r1 - r0, c1 - c0
-    n = np.maximum(np.abs(dr), np.abs(dc))  # steps per beam (cells before the end cell)
+    n = np.ceil(np.maximum(np.abs(dr), np.abs(dc)) - 1e-9).astype(np.int64)
+    n = np.maximum(n, 0)
     total = int(n.sum())
     if total == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     beam = np.repeat(np.arange(len(n)), n)
     start = np.cumsum(n) - n
-    k = np.arange(total) - start[beam]
-    t = k / n[beam]
-    rows = r0[beam] + np.floor(t * dr[beam] + 0.5).astype(np.int64)
-    cols = c0[beam] + np.floor(t * dc[beam] + 0.5).astype(np.int64)
+    t = (np.arange(total) - start[beam]) / n[beam]
+    rows = np.floor(r0[beam] + t * dr[beam] + 1e-9).astype(np.int64)
+    cols = np.floor(c0[beam] + t * dc[beam] + 1e-9).astype(np.int64)
     return rows, cols
 
 
@@ -189,7 +195,10 @@ class LogOddsGrid:
         self.ensure(min(hx.min(), x), min(hy.min(), y), max(hx.max(), x), max(hy.max(), y))
         hr, hc = self.cell(hx, hy)
         rr, rc = self.cell(x, y)
-        fr, fc = trace_cells(np.full_like(hr, rr), np.full_like(hc, rc), hr, hc)
+        res = cfg.resolution
+        u0, v0 = (x - self.origin[0]) / res, (y - self.origin[1]) / res
+        fr, fc = trace_cells(np.full(len(hx), v0), np.full(len(hx), u0),
+                             (hy - self.origin[1]) / res, (hx - self.origin[0]) / res)
         # a window round the scan: the masks cost its size, not the map's
         r_lo, r_hi = int(min(hr.min(), rr)), int(max(hr.max(), rr)) + 1
         c_lo, c_hi = int(min(hc.min(), rc)), int(max(hc.max(), rc)) + 1
@@ -264,18 +273,6 @@ class Match:
     n_points: int
 
 
-def _normals(tree: cKDTree, pts: np.ndarray, k: int = 7) -> np.ndarray:
-    """Unit normal of each map point: the least principal axis of its k nearest neighbours."""
-    k = min(k, len(pts))
-    _, j = tree.query(pts, k=k)
-    nb = pts[j] - pts[j].mean(axis=1, keepdims=True)
-    sxx = (nb[..., 0] ** 2).sum(1)
-    syy = (nb[..., 1] ** 2).sum(1)
-    sxy = (nb[..., 0] * nb[..., 1]).sum(1)
-    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy) + math.pi / 2  # the major axis + 90 degrees
-    return np.stack([np.cos(ang), np.sin(ang)], 1)
-
-
 class LikelihoodField:
     """exp(-d^2 / 2 sigma^2) of the map's occupied cells, fine and coarse, padded by the search
     window so that integer lookups never leave the array. ``update`` redoes only a window round the
@@ -294,6 +291,11 @@ class LikelihoodField:
         self.coarse = np.zeros(self.occ.shape, np.float32)
         self.pooled = np.zeros(self.occ.shape, np.float32)
         self.fgg = np.zeros(self.occ.shape + (3,), np.float32)  # fine value, d/dx, d/dy (per metre)
+        # per cell: the nearest occupied cell (padded row, col; from the distance transform), and per
+        # occupied cell the normal of its surface (the occupancy's structure tensor): the ICP's pairs
+        self.near = np.zeros(self.occ.shape + (2,), np.int32)
+        self.normal = np.zeros(self.occ.shape + (2,), np.float32)
+        self.grid = grid
         self.origin = (grid.origin[0] - p * res, grid.origin[1] - p * res)
         self.shape_version = grid.shape_version
         self.n_occupied = 0
@@ -306,18 +308,25 @@ class LikelihoodField:
         r0, r1, c0, c1 = box
         self.occ[p + r0:p + r1, p + c0:p + c1] = grid.occupied()[r0:r1, c0:c1]
         self.n_occupied = int(np.count_nonzero(self.occ))
-        self.tree = self.normals = None
-        if self.n_occupied >= 3:
-            pts = grid.hit_points()
-            self.tree = cKDTree(pts)
-            self.normals = _normals(self.tree, pts)
         # output window O (padded coordinates), input window I = O + reach
         o0, o1 = max(p + r0 - k, 0), min(p + r1 + k, H)
         q0, q1 = max(p + c0 - k, 0), min(p + c1 + k, W)
         i0, i1, j0, j1 = max(o0 - k, 0), min(o1 + k, H), max(q0 - k, 0), min(q1 + k, W)
         occ = self.occ[i0:i1, j0:j1]
         if occ.any():
-            d = ndimage.distance_transform_edt(~occ)[o0 - i0:o1 - i0, q0 - j0:q1 - j0] * self.res
+            dd, ind = ndimage.distance_transform_edt(~occ, return_indices=True)
+            d = dd[o0 - i0:o1 - i0, q0 - j0:q1 - j0] * self.res
+            self.near[o0:o1, q0:q1, 0] = ind[0, o0 - i0:o1 - i0, q0 - j0:q1 - j0] + i0
+            self.near[o0:o1, q0:q1, 1] = ind[1, o0 - i0:o1 - i0, q0 - j0:q1 - j0] + j0
+            # structure tensor of the occupancy: its main direction is the surface normal
+            f = occ.astype(np.float32)
+            gx, gy = ndimage.sobel(f, 1), ndimage.sobel(f, 0)
+            jxx = ndimage.gaussian_filter(gx * gx, 1.0)
+            jyy = ndimage.gaussian_filter(gy * gy, 1.0)
+            jxy = ndimage.gaussian_filter(gx * gy, 1.0)
+            ang = 0.5 * np.arctan2(2 * jxy, jxx - jyy)[o0 - i0:o1 - i0, q0 - j0:q1 - j0]
+            self.normal[o0:o1, q0:q1, 0] = np.cos(ang)
+            self.normal[o0:o1, q0:q1, 1] = np.sin(ang)
         else:
             d = np.full((o1 - o0, q1 - q0), np.inf)
         d2 = d * d
@@ -456,7 +465,7 @@ class ScanMatcher:
 
     def _refine(self, fieldmap: LikelihoodField, est: np.ndarray, px, py) -> tuple[np.ndarray, float]:
         """Point-to-point ICP (closed form, Kabsch in 2-D) of the end points against the map's
-        mean hit points (a scipy KD-tree), pairs further than ``icp_reject`` dropped, from the best
+        mean hit points (each point paired with the nearest occupied cell, from the distance transform), pairs further than ``icp_reject`` dropped, from the best
         coarse candidate. Kept only when it raises the fine field's mean value."""
         cfg = self.cfg
 
@@ -466,26 +475,38 @@ class ScanMatcher:
 
         start = est.copy()
         s0 = score(start)
-        tree = fieldmap.tree
-        if tree is None:
+        if fieldmap.n_occupied < 3:
             return start, s0
-        pts = np.stack([px, py], 1)
-        normals = fieldmap.normals
+        g = fieldmap.grid
+        hits = g.hits
+        p = fieldmap.pad
+        H, W = fieldmap.coarse.shape
+        inv = 1.0 / fieldmap.res
+        ox, oy = fieldmap.origin
         for _ in range(cfg.refine_iterations):
             c, s = math.cos(est[2]), math.sin(est[2])
-            q = pts @ np.array([[c, s], [-s, c]]) + est[:2]
-            d, j = tree.query(q, distance_upper_bound=cfg.icp_reject)
-            ok = np.isfinite(d)
-            if ok.sum() < cfg.min_points:
+            qx = est[0] + c * px - s * py
+            qy = est[1] + s * px + c * py
+            col = np.minimum(np.maximum(((qx - ox) * inv).astype(np.int64), 0), W - 1)
+            row = np.minimum(np.maximum(((qy - oy) * inv).astype(np.int64), 0), H - 1)
+            nr, nc = fieldmap.near[row, col, 0], fieldmap.near[row, col, 1]
+            hr = np.minimum(np.maximum(nr - p, 0), hits.shape[0] - 1)
+            hc = np.minimum(np.maximum(nc - p, 0), hits.shape[1] - 1)
+            hp = hits[hr, hc]
+            cnt = np.maximum(hp[:, 2], 1.0)
+            bx, by = hp[:, 0] / cnt, hp[:, 1] / cnt
+            ok = (hp[:, 2] > 0) & ((qx - bx) ** 2 + (qy - by) ** 2 < cfg.icp_reject ** 2)
+            if int(ok.sum()) < cfg.min_points:
                 break
-            a, b, nrm = q[ok], tree.data[j[ok]], normals[j[ok]]
-            # point-to-line, linearised in the rotation about the pose: r = n . (a + dth x (a - p) + t - b)
-            rel = a - est[:2]
-            Jt = nrm[:, 0] * -rel[:, 1] + nrm[:, 1] * rel[:, 0]
-            J = np.stack([nrm[:, 0], nrm[:, 1], Jt], 1)
-            r = (nrm * (a - b)).sum(1)
-            H = J.T @ J + np.diag([1e-6, 1e-6, 1e-6]) * len(r)
-            step = -np.linalg.solve(H, J.T @ r)
+            nrm = fieldmap.normal[nr[ok], nc[ok]]
+            nx, ny = nrm[:, 0], nrm[:, 1]
+            ax, ay = qx[ok], qy[ok]
+            # point-to-line, linearised in the rotation about the pose: r = n . (q + dth x (q - p) + t - b)
+            Jt = -nx * (ay - est[1]) + ny * (ax - est[0])
+            J = np.stack([nx, ny, Jt], 1)
+            r = nx * (ax - bx[ok]) + ny * (ay - by[ok])
+            Hm = J.T @ J + np.diag([1e-6, 1e-6, 1e-6]) * len(r)
+            step = -np.linalg.solve(Hm, J.T @ r)
             est = est + step
             if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-4:
                 break
@@ -522,6 +543,7 @@ class Mapper:
 
     cfg: MapperConfig = field(default_factory=MapperConfig)
     match_scans: bool = True  # False: map at the odometry pose (a baseline, and for tests)
+    clock: Callable[[], float] = time.perf_counter  # what ``timing`` is measured with (the bench: thread CPU time)
 
     def __post_init__(self) -> None:
         self.grid: LogOddsGrid | None = None
@@ -554,14 +576,12 @@ class Mapper:
 
     def update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
                angles: np.ndarray, range_min: float = 0.0) -> Estimate:
-        import time
-
         cfg = self.cfg
         pred = self.pose_of(odom)
         if self.grid is None:
             self.grid = LogOddsGrid(cfg, (odom[0], odom[1]))
         moved = math.hypot(pred[0] - self._last_pred[0], pred[1] - self._last_pred[1]) if self._last_pred else 0.0
-        t0 = time.perf_counter()
+        t0 = self.clock()
         m: Match | None = None
         if self.match_scans and self.grid.updates > 0:
             self._since_field += 1
@@ -572,12 +592,12 @@ class Mapper:
             elif self.grid.dirty is not None and self._since_field >= cfg.field_every:
                 self._field.update(self.grid, self.grid.take_dirty())
                 self._since_field = 0
-            t1 = time.perf_counter()
+            t1 = self.clock()
             self.timing.fields = t1 - t0
             m = self.matcher.match(self._field, pred, self.points(ranges, angles, range_min))
         else:
             self.timing.fields = 0.0
-        t2 = time.perf_counter()
+        t2 = self.clock()
         self.timing.match = t2 - t0
         if m is not None and m.matched:
             est, cov = m.pose, m.cov
@@ -591,7 +611,7 @@ class Mapper:
             est, cov = pred, base + np.diag([g * g, g * g, g * g])
         self.correction = compose(est, inverse(odom))
         self.grid.integrate(est, ranges, angles, range_min)
-        self.timing.integrate = time.perf_counter() - t2
+        self.timing.integrate = self.clock() - t2
         self._last_pred = est
         self.n_scans += 1
         self.last = Estimate(stamp, est[0], est[1], est[2], np.asarray(cov, np.float64),

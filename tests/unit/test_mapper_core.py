@@ -104,16 +104,29 @@ def test_no_return_says_nothing():
 
 
 # ---------------------------------------------------------------------------- ray tracing
+def centres(*a):
+    return [np.asarray(v, float) + 0.5 for v in a]
+
+
 def test_ray_traced_cells_of_a_known_beam():
-    # from cell (0, 0) to (2, 5): Bresenham's cells, the end excluded
-    rows, cols = trace_cells(np.array([0]), np.array([0]), np.array([2]), np.array([5]))
+    # from the centre of cell (0, 0) to that of (2, 5): Bresenham's cells, the end excluded
+    rows, cols = trace_cells(*centres([0], [0], [2], [5]))
     assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 1), (1, 2), (1, 3), (2, 4)]
     # steep, negative: (0, 0) -> (-4, 1)
-    rows, cols = trace_cells(np.array([0]), np.array([0]), np.array([-4]), np.array([1]))
+    rows, cols = trace_cells(*centres([0], [0], [-4], [1]))
     assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (-1, 0), (-2, 1), (-3, 1)]
     # several beams at once, concatenated; a zero-length beam gives nothing
-    rows, cols = trace_cells(np.array([0, 3, 1]), np.array([0, 3, 1]), np.array([0, 3, 1]), np.array([3, 3, -1]))
+    rows, cols = trace_cells(*centres([0, 3, 1], [0, 3, 1], [0, 3, 1], [3, 3, -1]))
     assert list(zip(rows.tolist(), cols.tolist())) == [(0, 0), (0, 1), (0, 2), (1, 1), (1, 0)]
+
+
+def test_a_beam_from_inside_a_cell_stays_on_the_ray():
+    """A beam from y = 0.2 (low in its row) to y = -0.4 over 10 cells: the samples follow the
+    ray, which leaves row 0 after a third of the way (y 0.2 -> 0 at k = 3.3), where a centre-to-centre
+    line (row 0 -> row -1) would stay in row 0 for half of it."""
+    rows, cols = trace_cells(np.array([0.2]), np.array([0.5]), np.array([-0.4]), np.array([10.5]))
+    assert cols.tolist() == list(range(10))
+    assert rows.tolist() == [0, 0, 0, 0, -1, -1, -1, -1, -1, -1]
 
 
 def test_free_space_of_a_diagonal_beam_in_the_grid():

@@ -1,0 +1,275 @@
+"""`agv map`'s loop: frontier exploration in an in-process lockstep sim, mapping as it goes.
+
+It composes the services' own cores, as ``NavStack`` does: the sim's :class:`SimRunner` (with its
+odometry noise and lidar noise on), the mapper's :class:`Mapper` (log-odds grid + scan matching),
+the planner's :class:`GlobalPlannerCore` (astar on the partial map, unknown cells blocked) and the
+controller's :class:`WaypointFollower` (pid by default), which drives on the mapper's corrected pose,
+not the odometry. Per scan:
+
+1. the mapper matches the scan, corrects the pose and adds the scan to the map;
+2. with no goal (at the start, after reaching one, after a failure) the explorer turns once in place
+   (the lidar sees 180 degrees), then picks the nearest reachable frontier cluster
+   (services/mapper/frontier.py) and plans to it on the current map;
+3. every ``replan_period`` s the plan is made again on the grown map, and the goal dropped when its
+   frontier is gone (the area behind it is known now);
+4. it ends when no reachable frontier is left, at the time limit, or on a collision.
+
+The sim's ground truth is read only for the trace and the scores, never by the loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.grid import GridMap
+from common.messages import LaserScan, Odometry, Path
+from services.mapper.core import Mapper, MapperConfig
+from services.mapper.frontier import FrontierConfig, frontier_mask, frontiers
+from services.mapper.quality import MapScores, score_map
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    max_time: float = 900.0         # s of sim time
+    replan_period: float = 2.0      # s of sim time between plans on the grown map
+    goal_timeout: float = 60.0      # s on one goal before it is given up
+    spin_speed: float = 0.8         # rad/s of the look-around turn
+    planner: str = "astar"
+    controller: str = "pid"
+    planner_margin: float = 0.1     # inflation beyond the robot radius the planner keeps
+    seed: int = 0
+    velocity_error: float = 0.02    # odometry noise (0 = off)
+    heading_drift: float = math.radians(0.5)
+    lidar_noise: bool = True
+    frontier: FrontierConfig = FrontierConfig()
+    mapper: MapperConfig = MapperConfig()
+
+
+@dataclass
+class ExploreResult:
+    outcome: str                    # "done" (no frontier left), "time", "collision"
+    sim_time: float
+    wall_time: float
+    grid: GridMap
+    scores: MapScores
+    truth: GridMap
+    start: tuple[float, float]
+    poses: list[tuple[float, float, float]] = field(default_factory=list)   # the mapper's
+    truth_poses: list[tuple[float, float, float]] = field(default_factory=list)
+    goals: list[tuple[float, float]] = field(default_factory=list)
+    pose_errors: list[float] = field(default_factory=list)                   # m, per scan
+    heading_errors: list[float] = field(default_factory=list)                # rad, per scan
+    update_ms: list[float] = field(default_factory=list)
+    match_ms: list[float] = field(default_factory=list)
+
+
+Progress = Callable[[float, float, MapScores | None], None]  # (sim time, max time, scores now)
+
+
+class Explorer:
+    def __init__(self, world: str, cfg: ExploreConfig = ExploreConfig()) -> None:
+        from services.global_planner.core import GlobalPlannerCore, PlannerConfig, make_planner
+        from services.local_controller.core import make_controller
+        from services.local_controller.follower import WaypointFollower
+        from services.sim.core import LidarConfig, OdomNoiseConfig, SimCore, SimRunner
+
+        self.cfg = cfg
+        lidar = LidarConfig() if cfg.lidar_noise else LidarConfig(noise_std=0.0, dropout=0.0)
+        self.core = SimCore(world, lidar=lidar, seed=cfg.seed,
+                            odom_noise=OdomNoiseConfig(cfg.velocity_error, cfg.heading_drift))
+        self.sim = SimRunner(self.core)
+        pcfg = PlannerConfig(margin=cfg.planner_margin)
+        self.planner = GlobalPlannerCore(make_planner(cfg.planner, None, pcfg), pcfg)
+        self.follower = WaypointFollower(make_controller(cfg.controller, None))
+        self.mapper = Mapper(cfg.mapper)
+        g = self.core.grid
+        self.truth = GridMap(g.data, g.resolution, (g.origin_x, g.origin_y))
+
+    def close(self) -> None:
+        self.core.close()
+
+    def scores(self) -> MapScores:
+        grid = self.mapper.map(crop=False)
+        assert grid is not None
+        st = self.core.world.start
+        return score_map(grid, self.truth, (st[0], st[1]))
+
+    def run(self, progress: Progress | None = None, progress_every: float = 2.0) -> ExploreResult:
+        cfg = self.cfg
+        t_wall = time.perf_counter()
+        out = self.sim.reset(seed=cfg.seed)
+        odom, scan = _latest(out)
+        angles = scan.angle_min + scan.angle_increment * np.arange(len(scan.ranges))
+        st = self.core.world.start
+        res = ExploreResult("time", 0.0, 0.0, GridMap(np.zeros((1, 1), np.int8), 0.05), MapScores(0, 0, 0, 0, 0),
+                            self.truth, (st[0], st[1]))
+        goal: tuple[float, float] | None = None
+        goal_since = 0.0
+        last_plan = -math.inf
+        spin_left = 2 * math.pi  # look round first
+        blacklist: list[tuple[float, float]] = []
+        goal_n = 0
+        next_progress = 0.0
+        outcome = "time"
+        while odom.stamp < cfg.max_time - 1e-9:
+            now = odom.stamp
+            est = self.mapper.update(now, (odom.x, odom.y, odom.theta), np.asarray(scan.ranges, np.float64),
+                                     angles, scan.range_min)
+            tm = self.mapper.timing
+            res.update_ms.append((tm.match + tm.integrate) * 1e3)
+            res.match_ms.append(tm.match * 1e3)
+            gt = self.core.ground_truth()
+            res.poses.append((est.x, est.y, est.theta))
+            res.truth_poses.append((gt.x, gt.y, gt.theta))
+            res.pose_errors.append(math.hypot(est.x - gt.x, est.y - gt.y))
+            res.heading_errors.append(abs(math.remainder(est.theta - gt.theta, 2 * math.pi)))
+            pose = Odometry(stamp=now, x=est.x, y=est.y, theta=est.theta, v=odom.v, w=odom.w)
+            if progress is not None and now >= next_progress:
+                next_progress = now + progress_every
+                progress(now, cfg.max_time, self.scores())
+            v, w = 0.0, 0.0
+            if spin_left > 0:
+                w = cfg.spin_speed
+                spin_left -= abs(odom.w) * self.core.robot_cfg.control_period if odom.w else 0.0
+                if odom.stamp > 0 and abs(odom.w) < 1e-3 and spin_left < 2 * math.pi - 0.5:
+                    spin_left = 0.0  # not turning (held): give up the turn
+            else:
+                grid = None
+                if goal is not None and now - goal_since > cfg.goal_timeout:
+                    blacklist.append(goal)
+                    goal = None
+                if goal is not None and now - last_plan >= cfg.replan_period:
+                    grid = self.mapper.map(crop=False)
+                    if not _frontier_near(grid, goal, cfg.frontier.view_radius + 0.2):
+                        goal = None  # its frontier is known now
+                    else:
+                        path = self._plan(grid, pose, goal, now, goal_n)
+                        last_plan = now
+                        if path.status == "no_path":
+                            blacklist.append(goal)
+                            goal = None
+                        else:
+                            self.follower.set_path(path)
+                if goal is None:
+                    grid = grid or self.mapper.map(crop=False)
+                    goal = self._next_goal(grid, pose, blacklist, now, goal_n)
+                    if goal is None:
+                        outcome = "done"
+                        break
+                    goal_n += 1
+                    goal_since = last_plan = now
+                    res.goals.append(goal)
+                step = self.follower.step(scan, pose)
+                state = step.status.state if step.status is not None else self.follower.state
+                if state == "reached":  # look round; what is left of its frontier is not seen from here
+                    blacklist.append(goal)  # type: ignore[arg-type]
+                    goal, spin_left = None, 2 * math.pi
+                elif state == "failed":
+                    blacklist.append(goal)  # type: ignore[arg-type]
+                    goal = None
+                else:
+                    if step.replan is not None:
+                        self.planner.add_obstacles(step.replan.obstacles, now)
+                        last_plan = -math.inf  # plan again at once
+                    v, w = step.twist.v, step.twist.w
+            odom2, scan2 = _latest(self.sim.lockstep({"r0": (v, w)}))
+            odom, scan = odom2 or odom, scan2 or scan
+            if self.core.state().collided:
+                outcome = "collision"
+                break
+        res.outcome = outcome
+        res.sim_time = float(odom.stamp)
+        res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
+        res.scores = self.scores()
+        res.wall_time = time.perf_counter() - t_wall
+        if progress is not None:
+            progress(res.sim_time, cfg.max_time, res.scores)
+        return res
+
+    def _plan(self, grid: GridMap, pose: Odometry, goal, now: float, n: int) -> Path:
+        from services.stack.core import path_message
+
+        self.planner.set_map(grid)
+        r = self.planner.plan((pose.x, pose.y), goal, now)
+        return path_message(f"explore-{n}", r.planner, r.status, r.points, now, r.stage)
+
+    def _next_goal(self, grid: GridMap, pose: Odometry, blacklist, now: float, n: int):
+        """The nearest reachable frontier that the planner can plan to, or None."""
+        for f in frontiers(grid, (pose.x, pose.y), self.cfg.frontier, blacklist)[:5]:
+            path = self._plan(grid, pose, f.goal, now, n + 1)
+            if path.status != "no_path":
+                self.follower.set_path(path)
+                return f.goal
+            blacklist.append(f.goal)
+        return None
+
+
+def _frontier_near(grid: GridMap, xy, radius: float) -> bool:
+    r, c = grid.world_to_cell(xy[0], xy[1])
+    k = int(math.ceil(radius / grid.resolution))
+    r0, c0 = max(int(r) - k, 0), max(int(c) - k, 0)
+    sub = grid.data[r0:int(r) + k + 1, c0:int(c) + k + 1]
+    return bool(sub.size and frontier_mask(sub).sum() >= 3)
+
+
+def _latest(out) -> tuple[Odometry | None, LaserScan | None]:
+    odom = scan = None
+    for _, msg in out:
+        if isinstance(msg, Odometry):
+            odom = msg
+        else:
+            scan = msg
+    return odom, scan
+
+
+def plot_map(res: ExploreResult, out, title: str = ""):
+    """The built map (free white, unknown grey, occupied black) over the true walls (red where the
+    world's raster is occupied and the map is not, blue where the map is and the raster is not),
+    the mapper's path, the true path and the frontier goals."""
+    from pathlib import Path as _P
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common.grid import FREE, OCCUPIED
+    from services.mapper.quality import on_lattice
+
+    truth = res.truth
+    data = on_lattice(res.grid, truth)
+    img = np.full(data.shape + (3,), 0.62)
+    img[data == FREE] = 1.0
+    img[data == OCCUPIED] = 0.1
+    t_occ, m_occ = truth.data == OCCUPIED, data == OCCUPIED
+    img[t_occ & ~m_occ] = (0.95, 0.35, 0.35)   # a true wall cell the map lacks
+    img[m_occ & ~t_occ] = (0.25, 0.45, 0.95)   # a map obstacle the world lacks
+    x0, y0, x1, y1 = truth.bounds
+    fig, ax = plt.subplots(figsize=(7, 7 * (y1 - y0) / max(x1 - x0, 1e-9) + 0.6))
+    ax.imshow(img, origin="lower", extent=(x0, x1, y0, y1), interpolation="nearest")
+    tp = np.asarray(res.truth_poses).reshape(-1, 3)
+    mp = np.asarray(res.poses).reshape(-1, 3)
+    if len(tp):
+        ax.plot(tp[:, 0], tp[:, 1], "-", color="tab:green", lw=1.2, alpha=0.8, label="true path")
+        ax.plot(mp[:, 0], mp[:, 1], "--", color="tab:orange", lw=1.0, alpha=0.9, label="mapper's pose")
+        ax.plot(tp[0, 0], tp[0, 1], "o", color="tab:green", ms=7)
+    g = np.asarray(res.goals).reshape(-1, 2)
+    if len(g):
+        ax.plot(g[:, 0], g[:, 1], "x", color="tab:purple", ms=5, label="frontier goals")
+    s = res.scores
+    ax.set_title(title or f"IoU {s.iou:.3f}, explored {100 * s.explored:.1f} %, {res.sim_time:.0f} s ({res.outcome})")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal")
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+    fig.tight_layout()
+    out = _P(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
