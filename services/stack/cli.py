@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from typing import Annotated
 
 import typer
@@ -50,14 +51,17 @@ def _zenoh_args(zenoh: ZenohArgs) -> list[str]:
     return args
 
 
-def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, seed: int, clock: str,
-                rtf: float, zargs: list[str], embedded_router: str | None,
-                role_args: dict[str, list[str]] | None = None, view_port: int | None = None):
-    """The router (when embedded) and the three services, and `agv view` on ``view_port`` when given;
-    ``role_args`` adds options to a service by its role name (`agv up --secure`: each its own client
-    config)."""
+def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str | Sequence[str], seed: int,
+                clock: str, rtf: float, zargs: list[str], embedded_router: str | None,
+                role_args: dict[str, list[str]] | None = None, view_port: int | None = None,
+                weights: dict[str, str] | None = None):
+    """The router (when embedded), one sim with every robot, a planner and a controller per robot
+    (named planner-r1, controller-r1 when there are several), and `agv view` on ``view_port`` when
+    given; ``role_args`` adds options to a service by its role name (`agv up --secure`: each its own
+    client config); ``weights`` maps a learned part (planner, controller) to its safetensors file."""
     from services.stack.supervisor import ServiceSpec, agv_argv
 
+    robots = (robot,) if isinstance(robot, str) else tuple(robot)
     own = role_args or {}
     common = ["--ns", ns, *zargs]
     if embedded_router:
@@ -65,14 +69,15 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str, 
     specs = []
     if embedded_router:
         specs.append(ServiceSpec("router", agv_argv("router", "--listen", embedded_router)))
-    specs += [
-        ServiceSpec("sim", agv_argv("sim", "--world", world, "--robot", robot, "--clock", clock,
-                                    "--rtf", str(rtf), "--seed", str(seed), *common, *own.get("sim", []))),
-        ServiceSpec("planner", agv_argv("planner", "--algo", planner, "--robot", robot, *common,
-                                        *own.get("planner", []))),
-        ServiceSpec("controller", agv_argv("controller", "--algo", controller, "--robot", robot, *common,
-                                           *own.get("controller", []))),
-    ]
+    fleet = ["--robots", ",".join(robots)] if len(robots) > 1 else ["--robot", robots[0]]
+    specs.append(ServiceSpec("sim", agv_argv("sim", "--world", world, *fleet, "--clock", clock, "--rtf", str(rtf),
+                                             "--seed", str(seed), *common, *own.get("sim", []))))
+    for r in robots:
+        suffix = f"-{r}" if len(robots) > 1 else ""
+        for part, algo in (("planner", planner), ("controller", controller)):
+            w = ["--weights", weights[part]] if weights and part in weights else []
+            specs.append(ServiceSpec(part + suffix, agv_argv(part, "--algo", algo, "--robot", r, *w, *common,
+                                                             *own.get(part, []))))
     if view_port is not None:
         specs.append(ServiceSpec("viewer", agv_argv("view", "--port", str(view_port), *common,
                                                     *own.get("viewer", []))))
@@ -93,9 +98,16 @@ def up(
     view: Annotated[bool, typer.Option("--view", help="also start `agv view`: the stack live in Foxglove "
                                                       "(ws://127.0.0.1:8765)")] = False,
     view_port: Annotated[int, typer.Option("--view-port", help="with --view: its port on 127.0.0.1")] = 8765,
+    robots: Annotated[str | None, typer.Option("--robots", help="a fleet, as 'r0,r1,...': one sim with every robot "
+                                                                "(each in the others' lidar), a planner and a "
+                                                                "controller per robot (in place of --robot)")] = None,
+    weights: Annotated[list[str] | None, typer.Option("--weights", metavar="PART=FILE", help="safetensors weights of "
+                                                      "a learned part: planner=FILE or controller=FILE (repeatable, "
+                                                      "or comma-separated; default: the shipped ones)")] = None,
     zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
-    """Start sim, planner and controller as supervised processes (a crashed one is restarted)."""
+    """Start sim, planner and controller as supervised processes (a crashed one is restarted);
+    with --robots, one sim with the whole fleet and a planner and a controller per robot."""
     setup_logging()
     _quiet_counters(stats)
     from common.transport import rendezvous_endpoint
@@ -103,7 +115,8 @@ def up(
 
     _check_algos(planner, controller)
     _check_world(world)
-    zenoh.keys()
+    fleet = _fleet(robots, zenoh)
+    parts = _weights(weights, planner, controller)
     zenoh.options()
     view_at = _view_port(view, view_port)
     explicit = bool(zenoh.connect or zenoh.listen or zenoh.zenoh_config)
@@ -113,9 +126,9 @@ def up(
         from services.stack.secure import SecureStack
 
         with SecureStack(zenoh.ns) as sec:
-            specs = [sec.router_spec(), *stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock,
+            specs = [sec.router_spec(), *stack_specs(world, planner, controller, zenoh.ns, fleet, seed, clock,
                                                       rtf, [], None, role_args=sec.role_args(),
-                                                      view_port=view_at)]
+                                                      view_port=view_at, weights=parts)]
             sec.announce()
             code = Supervisor(specs).run()
         raise typer.Exit(code)
@@ -123,10 +136,67 @@ def up(
     if router is not None and _endpoint_in_use(router):
         logging.getLogger("agv.up").info("a router or peer already listens at %s: joining it", router)
         router, zenoh = None, dataclasses.replace(zenoh, connect=(rendezvous_endpoint(),))
-    specs = stack_specs(world, planner, controller, zenoh.ns, zenoh.robot, seed, clock, rtf,
-                        _zenoh_args(zenoh), router, view_port=view_at)
+    specs = stack_specs(world, planner, controller, zenoh.ns, fleet, seed, clock, rtf,
+                        _zenoh_args(zenoh), router, view_port=view_at, weights=parts)
     # 1 when the supervisor gave a service up (it said why in one line): docker or systemd sees it
     raise typer.Exit(Supervisor(specs).run())
+
+
+def _fleet(robots: str | None, zenoh: ZenohArgs) -> tuple[str, ...]:
+    """--robots as names (each checked as a key chunk), or --robot alone; bad ones are one line, exit 2."""
+    if robots is None:
+        zenoh.keys()
+        return (zenoh.robot,)
+    from services.viewer.cli import parse_robots
+
+    names = parse_robots(robots)
+    if not names:
+        fail("--robots must name at least one robot, as 'r0,r1'")
+    for r in names:
+        zenoh.keys(r)
+    return names
+
+
+WEIGHTED_PARTS = ("planner", "controller")
+
+
+def _weights(given: list[str] | None, planner: str, controller: str) -> dict[str, str]:
+    """--weights planner=FILE,controller=FILE as {part: file}; an unknown part, a missing file or
+    weights of another part or algorithm are one line and exit 2, before any process starts."""
+    from pathlib import Path
+
+    from services.cliutil import weights_mismatch
+
+    out: dict[str, str] = {}
+    for item in (i.strip() for g in given or () for i in g.split(",") if i.strip()):
+        part, eq, path = item.partition("=")
+        part = part.strip()
+        if not eq or part not in WEIGHTED_PARTS or not path.strip():
+            fail(f"--weights takes {' or '.join(p + '=FILE' for p in WEIGHTED_PARTS)}, not {item!r}")
+        if part in out:
+            fail(f"--weights names the {part} twice")
+        path = path.strip()
+        algo = planner if part == "planner" else controller
+        learned = _learned_algos(part)
+        if algo not in learned:
+            fail(f"--weights {part}={path}: the {part} {algo} has no weights (learned: {', '.join(learned)})")
+        if not Path(path).is_file():
+            fail(f"--weights {part}={path}: no such file")
+        if wrong := weights_mismatch(path, part, algo):
+            fail(wrong)
+        out[part] = str(Path(path).resolve())
+    return out
+
+
+def _learned_algos(part: str) -> tuple[str, ...]:
+    """The algorithms of a part that load weights (the others refuse --weights)."""
+    if part == "planner":
+        from services.global_planner.core import REGISTRY
+
+        return tuple(name for name, spec in REGISTRY.items() if spec.weights is not None)
+    from services.cliutil import CONTROLLER_WEIGHTS
+
+    return tuple(CONTROLLER_WEIGHTS)
 
 
 def _view_port(view: bool, port: int) -> int | None:
