@@ -1,0 +1,75 @@
+"""Frontier detection and choice on hand-made partial maps; the map scores."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
+from services.mapper.frontier import FrontierConfig, frontier_mask, frontiers, sees
+from services.mapper.quality import score_map
+
+
+def test_frontier_cells_are_free_cells_next_to_unknown():
+    d = np.full((5, 6), UNKNOWN, np.int8)
+    d[1:4, 0:3] = FREE
+    d[2, 3] = OCCUPIED
+    m = frontier_mask(d)
+    # free cells with an unknown 4-neighbour: the free block's rim that touches unknown
+    expected = np.zeros_like(m)
+    expected[1, 0:3] = expected[3, 0:3] = True
+    expected[2, 2] = False  # its right neighbour is occupied, up/down free
+    expected[1:4, 2] = True
+    expected[2, 2] = False
+    assert np.array_equal(m, expected)
+
+
+def room(w: int = 60, h: int = 40) -> np.ndarray:
+    d = np.full((h, w), UNKNOWN, np.int8)
+    d[1:h - 1, 1:w - 1] = FREE
+    d[0, :] = d[-1, :] = OCCUPIED
+    d[:, 0] = d[:, -1] = OCCUPIED
+    return d
+
+
+def test_nearest_reachable_frontier_first_and_walls_block():
+    d = room()
+    d[:, 30] = OCCUPIED            # a wall splits the room, with a door at rows 12..28 (0.8 m)
+    d[12:29, 30] = FREE
+    d[5:15, 45:55] = UNKNOWN       # unknown pockets: one in the right half, one in the left
+    d[25:35, 5:12] = UNKNOWN
+    g = GridMap(d, 0.05, (0.0, 0.0))
+    fs = frontiers(g, (0.5, 0.5), FrontierConfig(margin=0.0))
+    assert len(fs) == 2
+    assert fs[0].centroid[0] < 1.5 < fs[1].centroid[0]  # the left pocket is nearer
+    assert fs[0].distance < fs[1].distance
+    # closing the door leaves the right pocket unreachable
+    d2 = d.copy()
+    d2[12:29, 30] = OCCUPIED
+    fs2 = frontiers(GridMap(d2, 0.05, (0.0, 0.0)), (0.5, 0.5), FrontierConfig(margin=0.0))
+    assert len(fs2) == 1 and fs2[0].centroid[0] < 1.5
+    # a blacklisted goal is not offered again: the pocket's next goal, further on, is
+    fs3 = frontiers(g, (0.5, 0.5), FrontierConfig(margin=0.0), blacklist=[fs[0].goal])
+    assert all(np.hypot(f.goal[0] - fs[0].goal[0], f.goal[1] - fs[0].goal[1]) >= 0.4 for f in fs3)
+
+
+def test_goal_sees_its_frontier():
+    d = room()
+    assert sees(d, (10, 10), (10, 40))
+    d[5:15, 25] = OCCUPIED
+    assert not sees(d, (10, 10), (10, 40))
+
+
+def test_no_frontier_when_the_map_is_closed():
+    g = GridMap(room(), 0.05, (0.0, 0.0))
+    assert frontiers(g, (1.0, 1.0)) == []
+
+
+def test_scores_of_a_perfect_and_a_shifted_map():
+    truth = GridMap(room(), 0.05, (0.0, 0.0))
+    s = score_map(truth, truth, (1.0, 1.0))
+    assert s.iou == 1.0 and s.explored == 1.0
+    shifted = GridMap(np.roll(room(), 1, axis=1), 0.05, (0.0, 0.0))
+    assert score_map(shifted, truth, (1.0, 1.0)).iou < 0.7
+    half = room()
+    half[:, 30:] = UNKNOWN
+    assert 0.45 < score_map(GridMap(half, 0.05, (0.0, 0.0)), truth, (1.0, 1.0)).explored < 0.55
