@@ -11,7 +11,7 @@ from services.cliutil import ZenohArgs, fail, zenoh_block
 
 @zenoh_block()
 def sim(
-    world: Annotated[str, typer.Option("--world", "-w", help="shipped world name, a TOML path, or gen:FAMILY[:seed=N][:key=value...]")] = "arena",
+    world: Annotated[str, typer.Option("--world", "-w", help="shipped world name, a TOML path, gen:FAMILY[:seed=N][:key=value...], or a map_server YAML")] = "arena",
     robots: Annotated[str | None, typer.Option("--robots", help="several robots in one world: r0,r1,...")] = None,
     clock: Annotated[str, typer.Option("--clock", help="realtime or lockstep")] = "realtime",
     rtf: Annotated[float, typer.Option("--rtf", help="real-time factor (realtime clock)")] = 1.0,

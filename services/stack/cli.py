@@ -86,7 +86,7 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str |
 
 @zenoh_block(without=("log_level",))
 def up(
-    world: Annotated[str, typer.Option(help="world name or TOML path")] = "arena_dynamic",
+    world: Annotated[str, typer.Option(help="world name, TOML path or map_server YAML")] = "arena_dynamic",
     planner: Annotated[str, typer.Option(help=PLANNER_HELP)] = "sac",
     controller: Annotated[str, typer.Option(help=CONTROLLER_HELP)] = "oddpg",
     seed: Annotated[int, typer.Option(help="sim seed")] = 0,
