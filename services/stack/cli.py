@@ -256,8 +256,13 @@ def goal(
     from rich.console import Console
 
     from common import messages as m
+    from common.bounds import BoundsError, check_goal, default_area
     from common.transport import Publisher, QoS, Subscriber, open_session
 
+    try:  # the planner would count and drop it: say so here, before anything is sent
+        check_goal(m.Goal(0.0, "", float(x), float(y)), default_area())
+    except BoundsError as e:
+        fail(f"agv goal: {e}")
     keys = zenoh.keys()
     try:
         session = open_session(zenoh.options())

@@ -56,3 +56,9 @@ def test_agv_eval_refuses_scenarios_outside_the_world(tmp_path, episode, words):
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"world": "open8x8", "episodes": [episode]}))
     _one_line_rc2(["eval", str(p), "--planner", "astar", "--controller", "pid"], "bad.json", *words)
+
+
+@pytest.mark.parametrize("x", ["1e18", "nan", "-inf"])
+def test_agv_goal_refuses_a_goal_no_planner_would_take(x):
+    """Before: `agv goal 1e18 0` sent it (the planner counted and dropped it) and exited 0."""
+    _one_line_rc2(["goal", "--", x, "0"], "agv goal", "Goal at", "outside the map")
