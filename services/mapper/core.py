@@ -61,7 +61,8 @@ class MapperConfig:
     occupied_thresh: float = 0.65  # map_server's trinary thresholds
     free_thresh: float = 0.196
     max_range: float = 9.5        # m: returns at or past this are not used
-    hit_depth: float = 0.025      # m: a return marks the point this far behind the surface
+    hit_depth: float = 0.025      # m: a return marks the point this far into its obstacle
+    normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching
     sigma: float = 0.05           # m, the fine likelihood field
@@ -71,6 +72,9 @@ class MapperConfig:
     angular_step: float = math.radians(1.0)
     refine_iterations: int = 8    # ICP steps after the coarse search
     icp_reject: float = 0.08      # m: ICP pairs further apart are outliers
+    icp_sigma: float = 0.02       # m: the std of a point's distance to its line
+    prior_xy: float = 0.02        # m: the prediction's std per scan (the odometry's increment is good to ~1 mm)
+    prior_theta: float = math.radians(0.5)
     beam_stride: int = 2          # every n-th beam for matching
     min_points: int = 30
     min_occupied: int = 40        # occupied cells in the map before matching is attempted
@@ -131,6 +135,48 @@ def trace_cells(r0, c0, r1, c1) -> tuple[np.ndarray, np.ndarray]:
     return rows, cols
 
 
+# ---------------------------------------------------------------------------- scan end points
+def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range_min: float = 0.0,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The beams' end points in the robot frame, each moved ``hit_depth`` into its obstacle.
+
+    The surface's normal at a return comes from its two neighbours' returns (when both are within
+    ``normal_gap`` of it); the point moves along that normal, away from the robot, so a wall seen at
+    a grazing angle is marked in its own cells, not half the time in the free cell before its
+    face (a move along the ray would barely enter it). Without neighbours it moves along the ray.
+    Returns (index of the beam, points [k, 2], trace end [k, 2]: where the free cells stop)."""
+    r = np.asarray(ranges, np.float64)
+    a = np.asarray(angles, np.float64)
+    ok = np.isfinite(r) & (r < cfg.max_range) & (r >= range_min)
+    idx = np.nonzero(ok)[0]
+    if not len(idx):
+        return idx, np.zeros((0, 2)), np.zeros((0, 2))
+    c, s = np.cos(a), np.sin(a)
+    rr = np.where(ok, r, 0.0)
+    px, py = rr * c, rr * s
+    # neighbours: i - 1 and i + 1, both valid and near
+    n = len(r)
+    prv, nxt = np.clip(idx - 1, 0, n - 1), np.clip(idx + 1, 0, n - 1)
+    gap2 = cfg.normal_gap ** 2
+    near_p = ok[prv] & (prv != idx) & ((px[prv] - px[idx]) ** 2 + (py[prv] - py[idx]) ** 2 < gap2)
+    near_n = ok[nxt] & (nxt != idx) & ((px[nxt] - px[idx]) ** 2 + (py[nxt] - py[idx]) ** 2 < gap2)
+    # on one straight-ish surface: the two halves turn by under 30 degrees (not across an edge)
+    ax_, ay_ = px[idx] - px[prv], py[idx] - py[prv]
+    bx_, by_ = px[nxt] - px[idx], py[nxt] - py[idx]
+    straight = ax_ * bx_ + ay_ * by_ > 0.866 * np.hypot(ax_, ay_) * np.hypot(bx_, by_)
+    has = near_p & near_n & straight
+    tx, ty = px[nxt] - px[prv], py[nxt] - py[prv]
+    tn = np.hypot(tx, ty)
+    has &= tn > 1e-9
+    nx, ny = np.where(has, -ty / np.maximum(tn, 1e-12), c[idx]), np.where(has, tx / np.maximum(tn, 1e-12), s[idx])
+    flip = nx * c[idx] + ny * s[idx] < 0  # point the normal away from the robot (into the obstacle)
+    nx, ny = np.where(flip, -nx, nx), np.where(flip, -ny, ny)
+    d = cfg.hit_depth
+    pts = np.stack([px[idx] + d * nx, py[idx] + d * ny], 1)
+    end = np.stack([px[idx], py[idx]], 1)
+    return idx, pts, end
+
+
 # ---------------------------------------------------------------------------- the grid
 class LogOddsGrid:
     """Log-odds occupancy on a lattice of ``resolution`` (cell (r, c) covers x in
@@ -184,21 +230,21 @@ class LogOddsGrid:
         """One scan from ``pose`` (x, y, theta; beam angles in the robot frame): hits marked, the
         cells on the way freed, clamped. Returns the number of beams used."""
         cfg = self.cfg
-        r = np.asarray(ranges, np.float64)
-        ok = np.isfinite(r) & (r < cfg.max_range) & (r >= range_min)
-        if not ok.any():
+        idx, pts, end = scan_points(ranges, angles, cfg, range_min)
+        if not len(idx):
             return 0
         x, y, th = pose
-        a = th + np.asarray(angles, np.float64)[ok]
-        d = r[ok] + cfg.hit_depth
-        hx, hy = x + d * np.cos(a), y + d * np.sin(a)
+        c, s = math.cos(th), math.sin(th)
+        hx, hy = x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]
+        ex, ey = x + c * end[:, 0] - s * end[:, 1], y + s * end[:, 0] + c * end[:, 1]
         self.ensure(min(hx.min(), x), min(hy.min(), y), max(hx.max(), x), max(hy.max(), y))
         hr, hc = self.cell(hx, hy)
         rr, rc = self.cell(x, y)
         res = cfg.resolution
         u0, v0 = (x - self.origin[0]) / res, (y - self.origin[1]) / res
+        # free cells up to the measured point (its own cell excluded: it may be the hit's)
         fr, fc = trace_cells(np.full(len(hx), v0), np.full(len(hx), u0),
-                             (hy - self.origin[1]) / res, (hx - self.origin[0]) / res)
+                             (ey - self.origin[1]) / res, (ex - self.origin[0]) / res)
         # a window round the scan: the masks cost its size, not the map's
         r_lo, r_hi = int(min(hr.min(), rr)), int(max(hr.max(), rr)) + 1
         c_lo, c_hi = int(min(hc.min(), rc)), int(max(hc.max(), rc)) + 1
@@ -221,7 +267,7 @@ class LogOddsGrid:
             d = self.dirty
             self.dirty = box if d is None else (min(d[0], box[0]), max(d[1], box[1]), min(d[2], box[2]), max(d[3], box[3]))
         self.updates += 1
-        return int(ok.sum())
+        return int(len(idx))
 
     def take_dirty(self) -> tuple[int, int, int, int] | None:
         d, self.dirty = self.dirty, None
@@ -334,10 +380,12 @@ class LikelihoodField:
         self.fgg[o0:o1, q0:q1, 0] = np.exp(-d2 / (2 * cfg.sigma ** 2))
         # the gradient and the 3 x 3 pooled bound read one cell round: redo them one cell wider
         g0, g1, h0, h1 = max(o0 - 1, 0), min(o1 + 1, H), max(q0 - 1, 0), min(q1 + 1, W)
-        fine = self.fgg[g0:g1, h0:h1, 0]
+        e0, e1, f0, f1 = max(g0 - 1, 0), min(g1 + 1, H), max(h0 - 1, 0), min(h1 + 1, W)
+        fine = self.fgg[e0:e1, f0:f1, 0]  # one more cell round: central differences at the window's edge too
         if fine.shape[0] > 1 and fine.shape[1] > 1:
             gy, gx = np.gradient(fine, self.res)
-            self.fgg[g0:g1, h0:h1, 1], self.fgg[g0:g1, h0:h1, 2] = gx, gy
+            self.fgg[g0:g1, h0:h1, 1] = gx[g0 - e0:g1 - e0, h0 - f0:h1 - f0]
+            self.fgg[g0:g1, h0:h1, 2] = gy[g0 - e0:g1 - e0, h0 - f0:h1 - f0]
         self.pooled[g0:g1, h0:h1] = ndimage.maximum_filter(self.coarse[max(g0 - 1, 0):g1 + 1, max(h0 - 1, 0):h1 + 1],
                                                            size=3, mode="constant")[g0 - max(g0 - 1, 0):g1 - max(g0 - 1, 0),
                                                                                      h0 - max(h0 - 1, 0):h1 - max(h0 - 1, 0)]
@@ -437,7 +485,14 @@ class ScanMatcher:
         i, dr, dc = best
         bx, by, bth = x0 + dc * res, y0 + dr * res, float(th[i])
         cov = self._spread(fieldmap, (bx, by, bth), px, py, best_s)
-        est, s_ref = self._refine(fieldmap, np.array([bx, by, bth]), px, py)
+        est, s_ref, c_ref = self._refine(fieldmap, np.array([bx, by, bth]), px, py, pose)
+        if (bx, by, bth) != tuple(pose):
+            # also from the prediction itself: where the scan pins the pose weakly (a wall alone,
+            # a turn in place) the lattice's best can sit a step off, in a basin of its own; the
+            # one with the lower ICP cost wins
+            est2, s2, c2 = self._refine(fieldmap, np.asarray(pose, np.float64), px, py, pose)
+            if c2 < c_ref:
+                est, s_ref = est2, s2
         if s_ref < cfg.min_score:
             return Match(pose, cov, s_ref, False, n)
         return Match((float(est[0]), float(est[1]), wrap(float(est[2]))), cov, s_ref, True, n)
@@ -463,30 +518,38 @@ class ScanMatcher:
         cov = (D * wgt.ravel()) @ D.T
         return cov + np.diag([res ** 2 / 12, res ** 2 / 12, cfg.angular_step ** 2 / 12])
 
-    def _refine(self, fieldmap: LikelihoodField, est: np.ndarray, px, py) -> tuple[np.ndarray, float]:
-        """Point-to-point ICP (closed form, Kabsch in 2-D) of the end points against the map's
-        mean hit points (each point paired with the nearest occupied cell, from the distance transform), pairs further than ``icp_reject`` dropped, from the best
-        coarse candidate. Kept only when it raises the fine field's mean value."""
+    def _refine(self, fieldmap: LikelihoodField, est: np.ndarray, px, py,
+                prior: tuple[float, float, float] | None = None) -> tuple[np.ndarray, float, float]:
+        """Point-to-line ICP (Gauss-Newton) of the end points against the map's mean hit points
+        (each point paired with the nearest occupied cell, from the distance transform; pairs
+        further than ``icp_reject`` dropped), from the best coarse candidate, with the prediction
+        as a prior (std ``prior_xy`` / ``prior_theta``): along a direction the scan does not pin
+        (a long wall seen alone) the odometry's prediction stands. Returns (pose, fine field score,
+        ICP cost); a refinement that raised the cost is undone."""
         cfg = self.cfg
+        if prior is None:
+            prior = (float(est[0]), float(est[1]), float(est[2]))
+        pr = np.asarray(prior, np.float64)
+        w_prior = np.array([1 / cfg.prior_xy ** 2, 1 / cfg.prior_xy ** 2, 1 / cfg.prior_theta ** 2]) * cfg.icp_sigma ** 2
 
         def score(e) -> float:
             c, s = math.cos(e[2]), math.sin(e[2])
             return float(fieldmap.value(e[0] + c * px - s * py, e[1] + s * px + c * py).mean())
 
         start = est.copy()
-        s0 = score(start)
         if fieldmap.n_occupied < 3:
-            return start, s0
-        g = fieldmap.grid
-        hits = g.hits
+            return start, score(start), math.inf
+        hits = fieldmap.grid.hits
         p = fieldmap.pad
         H, W = fieldmap.coarse.shape
         inv = 1.0 / fieldmap.res
         ox, oy = fieldmap.origin
-        for _ in range(cfg.refine_iterations):
-            c, s = math.cos(est[2]), math.sin(est[2])
-            qx = est[0] + c * px - s * py
-            qy = est[1] + s * px + c * py
+
+        def pairs(e, reject: float):
+            """(ok, points x, y, their pair's x, y, normals) for the pose e."""
+            c, s = math.cos(e[2]), math.sin(e[2])
+            qx = e[0] + c * px - s * py
+            qy = e[1] + s * px + c * py
             col = np.minimum(np.maximum(((qx - ox) * inv).astype(np.int64), 0), W - 1)
             row = np.minimum(np.maximum(((qy - oy) * inv).astype(np.int64), 0), H - 1)
             nr, nc = fieldmap.near[row, col, 0], fieldmap.near[row, col, 1]
@@ -495,23 +558,38 @@ class ScanMatcher:
             hp = hits[hr, hc]
             cnt = np.maximum(hp[:, 2], 1.0)
             bx, by = hp[:, 0] / cnt, hp[:, 1] / cnt
-            ok = (hp[:, 2] > 0) & ((qx - bx) ** 2 + (qy - by) ** 2 < cfg.icp_reject ** 2)
+            ok = (hp[:, 2] > 0) & ((qx - bx) ** 2 + (qy - by) ** 2 < reject * reject)
+            return ok, qx, qy, bx, by, fieldmap.normal[nr, nc]
+
+        def cost(e) -> float:
+            """Mean truncated point-to-line distance^2 (the objective, outliers at the cap)."""
+            ok, qx, qy, bx, by, nrm = pairs(e, cfg.icp_reject)
+            r2 = np.full(len(qx), cfg.icp_reject ** 2)
+            r2[ok] = np.minimum((nrm[ok, 0] * (qx[ok] - bx[ok]) + nrm[ok, 1] * (qy[ok] - by[ok])) ** 2, r2[ok])
+            return float(r2.mean())
+
+        for it in range(cfg.refine_iterations):
+            reject = max(cfg.icp_reject, 0.2 / (1 + it))  # wide first (a 1 degree error is 9 cm at 5 m), then tight
+            ok, qx, qy, bx, by, nrm = pairs(est, reject)
             if int(ok.sum()) < cfg.min_points:
                 break
-            nrm = fieldmap.normal[nr[ok], nc[ok]]
-            nx, ny = nrm[:, 0], nrm[:, 1]
+            nx, ny = nrm[ok, 0], nrm[ok, 1]
             ax, ay = qx[ok], qy[ok]
             # point-to-line, linearised in the rotation about the pose: r = n . (q + dth x (q - p) + t - b)
             Jt = -nx * (ay - est[1]) + ny * (ax - est[0])
             J = np.stack([nx, ny, Jt], 1)
             r = nx * (ax - bx[ok]) + ny * (ay - by[ok])
-            Hm = J.T @ J + np.diag([1e-6, 1e-6, 1e-6]) * len(r)
-            step = -np.linalg.solve(Hm, J.T @ r)
+            dev = est - pr
+            dev[2] = wrap(float(dev[2]))
+            Hm = J.T @ J + np.diag(w_prior)
+            step = -np.linalg.solve(Hm, J.T @ r + w_prior * dev)
             est = est + step
-            if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-4:
+            if reject <= cfg.icp_reject and abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and abs(step[2]) < 1e-4:
                 break
-        s1 = score(est)
-        return (est, s1) if s1 >= s0 - 0.02 else (start, s0)
+        c0, c1 = cost(start), cost(est)
+        if c1 > c0:  # diverged: keep where it started
+            est, c1 = start, c0
+        return est, score(est), c1
 
 
 # ---------------------------------------------------------------------------- the mapper
@@ -566,13 +644,10 @@ class Mapper:
         return compose(self.correction, odom)
 
     def points(self, ranges: np.ndarray, angles: np.ndarray, range_min: float = 0.0) -> np.ndarray:
-        """End points (robot frame, hit_depth behind the surface) of the beams used for matching."""
-        s = self.cfg.beam_stride
-        r = np.asarray(ranges, np.float64)[::s]
-        a = np.asarray(angles, np.float64)[::s]
-        ok = np.isfinite(r) & (r < self.cfg.max_range) & (r >= range_min)
-        d = r[ok] + self.cfg.hit_depth
-        return np.stack([d * np.cos(a[ok]), d * np.sin(a[ok])], 1)
+        """End points (robot frame, hit_depth into their obstacle, as the map marks them: see
+        scan_points) of every ``beam_stride``-th beam, for matching."""
+        idx, pts, _ = scan_points(ranges, angles, self.cfg, range_min)
+        return pts[idx % self.cfg.beam_stride == 0]
 
     def update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
                angles: np.ndarray, range_min: float = 0.0) -> Estimate:

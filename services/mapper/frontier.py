@@ -26,7 +26,7 @@ _EIGHT = np.ones((3, 3), bool)
 
 @dataclass(frozen=True)
 class FrontierConfig:
-    min_cells: int = 6           # a cluster smaller than this (0.3 m of frontier) is noise
+    min_cells: int = 10          # a cluster smaller than this (0.5 m of frontier) is noise
     view_radius: float = 0.8     # m: a goal may lie this far from its cluster
     robot_radius: float = 0.2
     margin: float = 0.1          # inflation = robot radius + margin (the planner's own may be wider)

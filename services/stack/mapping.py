@@ -7,9 +7,10 @@ controller's :class:`WaypointFollower` (pid by default), which drives on the map
 not the odometry. Per scan:
 
 1. the mapper matches the scan, corrects the pose and adds the scan to the map;
-2. with no goal (at the start, after reaching one, after a failure) the explorer turns once in place
-   (the lidar sees 180 degrees), then picks the nearest reachable frontier cluster
-   (services/mapper/frontier.py) and plans to it on the current map;
+2. at the start the explorer turns once in place (the lidar sees 180 degrees); with no goal (at the
+   start, after reaching one, after a failure) it picks the nearest reachable frontier cluster
+   (services/mapper/frontier.py) and plans to it on the current map; at a goal it turns to face
+   the goal's frontier, then picks the next;
 3. every ``replan_period`` s the plan is made again on the grown map, and the goal dropped when its
    frontier is gone (the area behind it is known now);
 4. it ends when no reachable frontier is left, at the time limit, or on a collision.
@@ -38,7 +39,8 @@ class ExploreConfig:
     max_time: float = 900.0         # s of sim time
     replan_period: float = 2.0      # s of sim time between plans on the grown map
     goal_timeout: float = 60.0      # s on one goal before it is given up
-    spin_speed: float = 0.8         # rad/s of the look-around turn
+    spin_speed: float = 0.8         # rad/s of the look-around turn (at the start) and of facing a frontier
+    face_tolerance: float = 0.25    # rad: facing the frontier of a reached goal within this
     planner: str = "astar"
     controller: str = "pid"
     planner_margin: float = 0.1     # inflation beyond the robot radius the planner keeps
@@ -109,11 +111,14 @@ class Explorer:
         res = ExploreResult("time", 0.0, 0.0, GridMap(np.zeros((1, 1), np.int8), 0.05), MapScores(0, 0, 0, 0, 0),
                             self.truth, (st[0], st[1]))
         goal: tuple[float, float] | None = None
+        self._look: tuple[float, float] | None = None  # the frontier the current goal is to see
+        face: tuple[float, float] | None = None  # turn toward this in place (a goal reached)
         goal_since = 0.0
         last_plan = -math.inf
         spin_left = 2 * math.pi  # look round first
         blacklist: list[tuple[float, float]] = []
         goal_n = 0
+        force_plan = False
         next_progress = 0.0
         outcome = "time"
         while odom.stamp < cfg.max_time - 1e-9:
@@ -133,7 +138,13 @@ class Explorer:
                 next_progress = now + progress_every
                 progress(now, cfg.max_time, self.scores())
             v, w = 0.0, 0.0
-            if spin_left > 0:
+            if face is not None:  # a goal reached: turn to look at its frontier (the lidar sees 180 degrees)
+                err = math.remainder(math.atan2(face[1] - est.y, face[0] - est.x) - est.theta, 2 * math.pi)
+                if abs(err) < cfg.face_tolerance:
+                    face = None
+                else:
+                    w = math.copysign(min(cfg.spin_speed, max(0.3, 1.5 * abs(err))), err)
+            elif spin_left > 0:
                 w = cfg.spin_speed
                 spin_left -= abs(odom.w) * self.core.robot_cfg.control_period if odom.w else 0.0
                 if odom.stamp > 0 and abs(odom.w) < 1e-3 and spin_left < 2 * math.pi - 0.5:
@@ -147,14 +158,17 @@ class Explorer:
                     grid = self.mapper.map(crop=False)
                     if not _frontier_near(grid, goal, cfg.frontier.view_radius + 0.2):
                         goal = None  # its frontier is known now
-                    else:
+                    elif force_plan or not self._path_clear(grid, pose, now):
+                        # the grown map blocks the plan (or the follower asked): plan again; a plan that
+                        # still holds is kept, so the follower's own stall rules and recovery can act
                         path = self._plan(grid, pose, goal, now, goal_n)
-                        last_plan = now
+                        force_plan = False
                         if path.status == "no_path":
                             blacklist.append(goal)
                             goal = None
                         else:
                             self.follower.set_path(path)
+                    last_plan = now
                 if goal is None:
                     grid = grid or self.mapper.map(crop=False)
                     goal = self._next_goal(grid, pose, blacklist, now, goal_n)
@@ -166,16 +180,16 @@ class Explorer:
                     res.goals.append(goal)
                 step = self.follower.step(scan, pose)
                 state = step.status.state if step.status is not None else self.follower.state
-                if state == "reached":  # look round; what is left of its frontier is not seen from here
+                if state == "reached":  # look at its frontier; what is left of it is not seen from here
                     blacklist.append(goal)  # type: ignore[arg-type]
-                    goal, spin_left = None, 2 * math.pi
+                    goal, face = None, self._look
                 elif state == "failed":
                     blacklist.append(goal)  # type: ignore[arg-type]
                     goal = None
                 else:
                     if step.replan is not None:
                         self.planner.add_obstacles(step.replan.obstacles, now)
-                        last_plan = -math.inf  # plan again at once
+                        last_plan, force_plan = -math.inf, True  # plan again at once
                     v, w = step.twist.v, step.twist.w
             odom2, scan2 = _latest(self.sim.lockstep({"r0": (v, w)}))
             odom, scan = odom2 or odom, scan2 or scan
@@ -191,6 +205,18 @@ class Explorer:
             progress(res.sim_time, cfg.max_time, res.scores)
         return res
 
+    def _path_clear(self, grid: GridMap, pose: Odometry, now: float) -> bool:
+        """The rest of the follower's path is still collision-free on the planner's cost map of
+        ``grid`` (from the robot to the waypoint it drives to, then waypoint to waypoint)."""
+        pts = np.asarray(self.follower.points, np.float64).reshape(-1, 2)[self.follower.index:]
+        if not len(pts):
+            return False
+        self.planner.set_map(grid)
+        cm = self.planner.context(now).cm
+        seg = np.vstack([[pose.x, pose.y], pts])
+        ok = cm.line_of_sight_many(seg[:-1], seg[1:])
+        return bool(ok[1:].all()) if len(ok) > 1 else True  # the first leg starts where the robot is (maybe in the inflation)
+
     def _plan(self, grid: GridMap, pose: Odometry, goal, now: float, n: int) -> Path:
         from services.stack.core import path_message
 
@@ -204,6 +230,7 @@ class Explorer:
             path = self._plan(grid, pose, f.goal, now, n + 1)
             if path.status != "no_path":
                 self.follower.set_path(path)
+                self._look = f.centroid
                 return f.goal
             blacklist.append(f.goal)
         return None

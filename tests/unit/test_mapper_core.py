@@ -48,24 +48,24 @@ def cast(pose, angles=ANGLES, room=ROOM, boxes=BOXES) -> np.ndarray:
 def test_log_odds_update_hand_computed():
     cfg = MapperConfig(l_occ=0.85, l_free=-0.4, l_min=-2.0, l_max=3.5)
     g = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
-    # one beam straight along +x from the centre of cell (r, c) of (0.025, 0.025): 1.0 m -> the end
-    # point 1.025 + 0.025 = 1.05 lies in column of x in [1.05, 1.10)
+    # one beam straight along +x from the centre of cell (r, c) of (0.025, 0.025): 0.975 m -> a face
+    # at x = 1.0 (a cell boundary); the hit 0.025 further in lies in the column of x in [1.0, 1.05)
     pose = (0.025, 0.025, 0.0)
-    g.integrate(pose, np.array([1.0]), np.array([0.0]))
+    g.integrate(pose, np.array([0.975]), np.array([0.0]))
     r, c0 = g.cell(0.025, 0.025)
-    _, c_hit = g.cell(1.075, 0.025)
+    _, c_hit = g.cell(1.025, 0.025)
     row = g.L[int(r)]
     assert row[int(c_hit)] == pytest.approx(0.85)
     assert np.allclose(row[int(c0):int(c_hit)], -0.4)  # the robot's cell up to the one before the hit
     assert row[int(c_hit) + 1] == 0.0 and row[int(c0) - 1] == 0.0  # beyond the hit / behind: untouched
     # a second and third scan: hit 0.85 * 3 = 2.55; free -0.4 * 3 = -1.2
     for _ in range(2):
-        g.integrate(pose, np.array([1.0]), np.array([0.0]))
+        g.integrate(pose, np.array([0.975]), np.array([0.0]))
     assert g.L[int(r), int(c_hit)] == pytest.approx(2.55)
     assert g.L[int(r), int(c0)] == pytest.approx(-1.2)
     # clamped: after 10 scans the hit sits at l_max, the free cells at l_min
     for _ in range(7):
-        g.integrate(pose, np.array([1.0]), np.array([0.0]))
+        g.integrate(pose, np.array([0.975]), np.array([0.0]))
     assert g.L[int(r), int(c_hit)] == pytest.approx(3.5)
     assert g.L[int(r), int(c0)] == pytest.approx(-2.0)
     # trinary with map_server's thresholds: p > 0.65 occupied, p < 0.196 free (L < -1.41)
@@ -86,10 +86,10 @@ def test_log_odds_one_update_per_cell_per_scan_and_hits_win():
     pose = (0.025, 0.025, 0.0)
     # two nearly equal beams cross the same cells: each cell is freed once, not twice; the second
     # beam's end lies on the first beam's way: it is a hit there, not also freed
-    g.integrate(pose, np.array([1.0, 0.5]), np.array([0.0, 0.0]))
+    g.integrate(pose, np.array([0.975, 0.475]), np.array([0.0, 0.0]))
     r, c0 = g.cell(*pose[:2])
-    _, c_short = g.cell(0.025 + 0.525, 0.025)
-    _, c_long = g.cell(0.025 + 1.025, 0.025)
+    _, c_short = g.cell(0.525, 0.025)
+    _, c_long = g.cell(1.025, 0.025)
     row = g.L[int(r)]
     assert row[int(c_short)] == pytest.approx(cfg.l_occ)
     assert row[int(c_long)] == pytest.approx(cfg.l_occ)
