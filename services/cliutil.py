@@ -149,8 +149,13 @@ def fail(message: str, code: int = 2) -> NoReturn:
 def zenoh_options(connect: list[str] | None, listen: list[str] | None, mode: str,
                   zenoh_config: str | None) -> ZenohOptions:
     try:
-        return ZenohOptions(mode=mode, connect=tuple(connect or ()), listen=tuple(listen or ()),
+        opts = ZenohOptions(mode=mode, connect=tuple(connect or ()), listen=tuple(listen or ()),
                             config_file=zenoh_config)
+        if zenoh_config:  # a bad file is one line here, before any import prints (pybullet's build time)
+            from common.transport import build_config
+
+            build_config(opts)
+        return opts
     except ValueError as e:
         fail(str(e))
 

@@ -47,6 +47,7 @@ def sim(
         fail("--lidar-noise must be >= 0, --lidar-dropout in [0, 1] and --lidar-bias in [0, 1]")
     if lidar not in ("fast", "pybullet"):  # core.LIDAR_CASTERS, without importing the sim for a usage error
         fail(f"--lidar must be fast or pybullet, got {lidar!r}")
+    opts = zenoh.options()  # a bad --zenoh-config is one line, before pybullet prints its build time
     try:
         w = worlds.load_world(world)
     except worlds.WorldError as e:
@@ -68,7 +69,6 @@ def sim(
         odom_noise = OdomNoiseConfig(velocity_error=odom_vel_error, heading_drift=odom_drift)
     except ValueError as e:
         fail(str(e))
-    opts = zenoh.options()
     zenoh.setup_logging()
     try:
         node = SimNode(w, names, cfg, opts, zenoh.ns, lidar=LidarConfig(noise_std=noise, dropout=dropout, caster=lidar,

@@ -62,3 +62,8 @@ def test_agv_eval_refuses_scenarios_outside_the_world(tmp_path, episode, words):
 def test_agv_goal_refuses_a_goal_no_planner_would_take(x):
     """Before: `agv goal 1e18 0` sent it (the planner counted and dropped it) and exited 0."""
     _one_line_rc2(["goal", "--", x, "0"], "agv goal", "Goal at", "outside the map")
+
+
+def test_a_bad_zenoh_config_is_one_line_before_pybullet_prints():
+    """Before: `agv sim --zenoh-config missing.json5` printed pybullet's build-time line, then the error."""
+    _one_line_rc2(["sim", "--zenoh-config", "/nonexistent/missing.json5"], "missing.json5", "not a valid zenoh config")
