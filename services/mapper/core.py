@@ -72,13 +72,17 @@ class MapperConfig:
     angular_step: float = math.radians(1.0)
     refine_iterations: int = 8    # ICP steps after the coarse search
     icp_reject: float = 0.08      # m: ICP pairs further apart are outliers
+    icp_reject_first: float = 0.2  # m: ... in the first iteration (then /2, /3, ... down to icp_reject)
     icp_sigma: float = 0.02       # m: the std of a point's distance to its line
     prior_xy: float = 0.02        # m: the prediction's std per scan (the odometry's increment is good to ~1 mm)
-    prior_theta: float = math.radians(0.5)
+    prior_theta: float = math.radians(2.0)
+    icp_correlation: float = 10.0  # points per independent one, for the prior's weight
     beam_stride: int = 2          # every n-th beam for matching
     min_points: int = 30
     min_occupied: int = 40        # occupied cells in the map before matching is attempted
     min_score: float = 0.35       # mean fine-field value at the best pose, else the prediction stands
+    key_distance: float = 0.0     # m: a scan goes into the map when the pose moved this far since the last (0: every scan)
+    key_angle: float = 0.0        # rad ... or turned this much
     field_every: int = 3          # scans: the likelihood field catches up with the map at most this often
     spread_gain: float = 40.0     # k of the covariance weights exp(k (s - s_best))
     unmatched_growth: float = 0.05  # std (m, and rad per m) added per metre driven without a match
@@ -530,7 +534,10 @@ class ScanMatcher:
         if prior is None:
             prior = (float(est[0]), float(est[1]), float(est[2]))
         pr = np.asarray(prior, np.float64)
-        w_prior = np.array([1 / cfg.prior_xy ** 2, 1 / cfg.prior_xy ** 2, 1 / cfg.prior_theta ** 2]) * cfg.icp_sigma ** 2
+        # the prior's weight in the units of the points' squared distances; the points' errors are
+        # not independent (one map, one quantisation), so they count as fewer (icp_correlation)
+        w_prior = (np.array([1 / cfg.prior_xy ** 2, 1 / cfg.prior_xy ** 2, 1 / cfg.prior_theta ** 2])
+                   * cfg.icp_sigma ** 2 * cfg.icp_correlation)
 
         def score(e) -> float:
             c, s = math.cos(e[2]), math.sin(e[2])
@@ -562,14 +569,17 @@ class ScanMatcher:
             return ok, qx, qy, bx, by, fieldmap.normal[nr, nc]
 
         def cost(e) -> float:
-            """Mean truncated point-to-line distance^2 (the objective, outliers at the cap)."""
+            """The objective: truncated point-to-line distances^2 (outliers at the cap) plus the
+            prior's term, per point. Where the scan does not pin a direction, the prior decides."""
             ok, qx, qy, bx, by, nrm = pairs(e, cfg.icp_reject)
             r2 = np.full(len(qx), cfg.icp_reject ** 2)
             r2[ok] = np.minimum((nrm[ok, 0] * (qx[ok] - bx[ok]) + nrm[ok, 1] * (qy[ok] - by[ok])) ** 2, r2[ok])
-            return float(r2.mean())
+            dev = np.asarray(e, np.float64) - pr
+            dev[2] = wrap(float(dev[2]))
+            return float((r2.sum() + (w_prior * dev * dev).sum()) / max(len(qx), 1))
 
         for it in range(cfg.refine_iterations):
-            reject = max(cfg.icp_reject, 0.2 / (1 + it))  # wide first (a 1 degree error is 9 cm at 5 m), then tight
+            reject = max(cfg.icp_reject, cfg.icp_reject_first / (1 + it))  # wide first (a 1 degree lattice error is 9 cm at 5 m), then tight
             ok, qx, qy, bx, by, nrm = pairs(est, reject)
             if int(ok.sum()) < cfg.min_points:
                 break
@@ -629,6 +639,8 @@ class Mapper:
         self.correction = (0.0, 0.0, 0.0)  # T: map <- odom
         self._field: LikelihoodField | None = None
         self._since_field = 0
+        self._last_key: tuple[float, float, float] | None = None
+        self.n_keys = 0
         self._unmatched = 0.0  # m driven since the last trusted match
         self._last_pred: tuple[float, float, float] | None = None
         self.last: Estimate | None = None
@@ -685,7 +697,14 @@ class Mapper:
                                                                           [(cfg.angular_step / 2) ** 2])
             est, cov = pred, base + np.diag([g * g, g * g, g * g])
         self.correction = compose(est, inverse(odom))
-        self.grid.integrate(est, ranges, angles, range_min)
+        lk = self._last_key
+        if (lk is None or math.hypot(est[0] - lk[0], est[1] - lk[1]) >= cfg.key_distance
+                or abs(wrap(est[2] - lk[2])) >= cfg.key_angle):
+            # a key scan: into the map. Between key scans the map stays as it is, so small errors of
+            # the matches in between do not go into the map and come back as the next reference
+            self.grid.integrate(est, ranges, angles, range_min)
+            self._last_key = est
+            self.n_keys += 1
         self.timing.integrate = self.clock() - t2
         self._last_pred = est
         self.n_scans += 1

@@ -38,6 +38,7 @@ def register(app: typer.Typer) -> None:
         max_minutes: Annotated[float, typer.Option(help="stop after this many minutes of the robot's (sim) time")] = 15.0,
         odom_noise: Annotated[str, typer.Option(help="odometry noise VELOCITY_ERROR,DRIFT_DEG_S (0,0 = off)")] = "0.02,0.5",
         no_lidar_noise: Annotated[bool, typer.Option("--no-lidar-noise", help="exact lidar ranges, no dropouts")] = False,
+        no_movers: Annotated[bool, typer.Option("--no-movers", help="leave the world's movers out (map the static site)")] = False,
         seed: Annotated[int, typer.Option(help="the sim's seed (noise draws)")] = 0,
         controller: Annotated[str, typer.Option(help="the controller that drives (pid, dwa, oddpg, ...)")] = "pid",
         png: Annotated[Path | None, typer.Option(help="PNG of the map over the true walls (default: OUT with .png)")] = None,
@@ -71,7 +72,7 @@ def register(app: typer.Typer) -> None:
         from services.stack.mapping import ExploreConfig, Explorer, plot_map
 
         cfg = ExploreConfig(max_time=max_minutes * 60.0, seed=seed, velocity_error=ve, heading_drift=drift,
-                            lidar_noise=not no_lidar_noise, controller=controller)
+                            lidar_noise=not no_lidar_noise, controller=controller, movers=not no_movers)
         err = Console(stderr=True)
         explorer = Explorer(world, cfg)
         try:
@@ -101,7 +102,7 @@ def register(app: typer.Typer) -> None:
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),
             "pose_error_p95_m": round(float(_pct(res.pose_errors, 95)), 4),
             "heading_error_p95_deg": round(math.degrees(float(_pct(res.heading_errors, 95))), 3),
-            "odom_noise": [ve, round(math.degrees(drift), 4)], "lidar_noise": not no_lidar_noise, "seed": seed,
+            "odom_noise": [ve, round(math.degrees(drift), 4)], "lidar_noise": not no_lidar_noise, "movers": not no_movers, "seed": seed,
             "yaml": str(out), "pgm": str(out.with_suffix(".pgm")), "png": str(png),
         }
         if json_out:

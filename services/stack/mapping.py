@@ -48,6 +48,7 @@ class ExploreConfig:
     velocity_error: float = 0.02    # odometry noise (0 = off)
     heading_drift: float = math.radians(0.5)
     lidar_noise: bool = True
+    movers: bool = True             # False: the world's movers are left out (a static site)
     frontier: FrontierConfig = FrontierConfig()
     mapper: MapperConfig = MapperConfig()
 
@@ -80,9 +81,16 @@ class Explorer:
         from services.local_controller.follower import WaypointFollower
         from services.sim.core import LidarConfig, OdomNoiseConfig, SimCore, SimRunner
 
+        from dataclasses import replace
+
+        from services.sim.world import load_world
+
         self.cfg = cfg
+        w = load_world(world)
+        if not cfg.movers:
+            w = replace(w, movers=())
         lidar = LidarConfig() if cfg.lidar_noise else LidarConfig(noise_std=0.0, dropout=0.0)
-        self.core = SimCore(world, lidar=lidar, seed=cfg.seed,
+        self.core = SimCore(w, lidar=lidar, seed=cfg.seed,
                             odom_noise=OdomNoiseConfig(cfg.velocity_error, cfg.heading_drift))
         self.sim = SimRunner(self.core)
         pcfg = PlannerConfig(margin=cfg.planner_margin)

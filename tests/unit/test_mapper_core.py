@@ -176,7 +176,9 @@ def test_room_map_has_walls_where_they_are():
 
 @pytest.mark.parametrize("offset", [(0.15, 0.0, 4.0), (-0.1, 0.12, -4.0), (0.0, -0.15, 2.5)])
 def test_scan_matching_recovers_a_known_offset(offset):
-    cfg = MapperConfig()
+    # a guess this far off is not a tracking prediction (good to ~1 mm per scan, which the default
+    # prior says): the prior is made as loose as the guess is
+    cfg = MapperConfig(prior_xy=0.5, prior_theta=math.radians(20.0))
     g = room_map([(0.0, 0.0, 0.0), (0.0, 0.0, math.pi), (0.0, 0.0, math.pi / 2), (0.0, 0.0, -math.pi / 2)], cfg)
     field_ = LikelihoodField(g)
     truth = (0.3, -0.2, math.radians(20.0))
