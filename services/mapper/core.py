@@ -62,6 +62,7 @@ class MapperConfig:
     free_thresh: float = 0.196
     max_range: float = 9.5        # m: returns at or past this are not used
     hit_depth: float = 0.025      # m: a return marks the point this far into its obstacle
+    surface_cells: bool = True    # the map marks cells an obstacle's face only partly covers (LogOddsGrid.surface_cells)
     normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching
@@ -195,7 +196,8 @@ class LogOddsGrid:
         self.L = np.zeros((n, n), np.float32)
         # per cell: the sum of the hit points (x, y) and their count, so a cell's obstacle point is
         # where its hits were, not its centre (the matcher's refinement aligns to these)
-        self.hits = np.zeros((n, n, 3), np.float32)
+        # (and, in channels 3-4, the sum of the measured surface points: see surface_cells)
+        self.hits = np.zeros((n, n, 5), np.float32)
         self.updates = 0  # scans integrated
         self.shape_version = 0  # bumps when the grid grows (a field must be rebuilt)
         # grid cells (r0, r1, c0, c1) whose occupied state changed since the field last caught up
@@ -263,7 +265,7 @@ class LogOddsGrid:
         win[free] += cfg.l_free
         win[hit] += cfg.l_occ
         np.clip(win, cfg.l_min, cfg.l_max, out=win)
-        np.add.at(self.hits, (hr, hc), np.stack([hx, hy, np.ones_like(hx)], 1).astype(np.float32))
+        np.add.at(self.hits, (hr, hc), np.stack([hx, hy, np.ones_like(hx), ex, ey], 1).astype(np.float32))
         changed = np.nonzero(was != (win > thr))
         if len(changed[0]):
             box = (r_lo + int(changed[0].min()), r_lo + int(changed[0].max()) + 1,
@@ -291,10 +293,35 @@ class LogOddsGrid:
     def free(self) -> np.ndarray:
         return self.L < self.cfg.l_free_thresh
 
+    def surface_cells(self, min_hits: int = 4, margin: float = 0.01) -> np.ndarray:
+        """Cells an obstacle only partly covers: where an occupied cell's mean measured surface
+        point (the mean of many returns: a few mm, where one return is +-1 cm) lies in a
+        neighbouring cell, at least ``margin`` inside it, that cell holds the obstacle's face too
+        (a face 1-2 cm into a cell, which the marks half a cell behind it step over)."""
+        occ = self.occupied()
+        h = self.hits
+        r, c = np.nonzero(occ & (h[..., 2] >= min_hits))
+        out = np.zeros(occ.shape, bool)
+        if not len(r):
+            return out
+        n = h[r, c, 2]
+        sx, sy = h[r, c, 3] / n, h[r, c, 4] / n
+        res = self.cfg.resolution
+        u = (sx - self.origin[0]) / res
+        v = (sy - self.origin[1]) / res
+        sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * res >= margin
+        moved = ((sr != r) | (sc != c)) & inside & (np.abs(sr - r) <= 1) & (np.abs(sc - c) <= 1)
+        ok = moved & (sr >= 0) & (sr < occ.shape[0]) & (sc >= 0) & (sc < occ.shape[1])
+        out[sr[ok], sc[ok]] = True
+        return out & ~occ
+
     def trinary(self) -> np.ndarray:
         data = np.full(self.L.shape, UNKNOWN, np.int8)
         data[self.free()] = FREE
         data[self.occupied()] = OCCUPIED
+        if self.cfg.surface_cells:
+            data[self.surface_cells()] = OCCUPIED
         return data
 
     def to_grid(self, crop: bool = True, margin: int = 2) -> GridMap:

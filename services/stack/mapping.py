@@ -62,6 +62,7 @@ class ExploreResult:
     scores: MapScores
     truth: GridMap
     start: tuple[float, float]
+    collided_with: str = ""         # the sim's "static", "mover[i]" on a collision
     poses: list[tuple[float, float, float]] = field(default_factory=list)   # the mapper's
     truth_poses: list[tuple[float, float, float]] = field(default_factory=list)
     goals: list[tuple[float, float]] = field(default_factory=list)
@@ -97,7 +98,16 @@ class Explorer:
         self.planner = GlobalPlannerCore(make_planner(cfg.planner, None, pcfg), pcfg)
         self.follower = WaypointFollower(make_controller(cfg.controller, None))
         self.mapper = Mapper(cfg.mapper)
-        g = self.core.grid
+        # the world's own raster, on the mapper's lattice (whole multiples of the resolution from
+        # the origin): a world whose bounds are not on it (gen: worlds) is rasterised over its
+        # bounds pushed out to the lattice, so that map and truth compare cell for cell
+        from services.sim.world import rasterize
+
+        res = cfg.mapper.resolution
+        x0, y0, x1, y1 = w.bounds
+        snapped = (math.floor(x0 / res + 1e-9) * res, math.floor(y0 / res + 1e-9) * res,
+                   math.ceil(x1 / res - 1e-9) * res, math.ceil(y1 / res - 1e-9) * res)
+        g = rasterize(replace(w, bounds=snapped), res)
         self.truth = GridMap(g.data, g.resolution, (g.origin_x, g.origin_y))
 
     def close(self) -> None:
@@ -205,6 +215,7 @@ class Explorer:
                 outcome = "collision"
                 break
         res.outcome = outcome
+        res.collided_with = self.core.state().collided_with
         res.sim_time = float(odom.stamp)
         res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
         res.scores = self.scores()

@@ -253,3 +253,21 @@ def test_mapper_takes_the_drift_out_of_the_odometry():
     assert max(errs) < 0.05, max(errs)
     assert odom_errs[-1] > 0.1  # the odometry alone did drift
     assert mp.n_matched > 250
+
+
+def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
+    """A wall face at x = 3.03 covers the cell [3.0, 3.05) in part (the world's raster marks it):
+    the mean of the measured surface points shows it; a face at x = 3.0 does not mark [2.95, 3.0)."""
+    pose = (0.0, 0.0, 0.0)
+    rng = np.random.default_rng(1)
+    for face, cell_x, want in ((3.03, 3.025, OCCUPIED), (3.0, 2.975, FREE)):
+        room = (-3.0, -2.0, face, 2.0)
+        g = LogOddsGrid(MapperConfig(), center=(0.0, 0.0))
+        for k in range(8):
+            p = (0.0, 0.3 * (k - 4) / 4, 0.2 * (k - 4) / 4)  # a few poses: oblique views too
+            g.integrate(p, cast(p, room=room, boxes=()) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+        t = g.trinary()
+        r, c = g.cell(cell_x, 0.0)
+        assert (t[int(r), int(c)] == OCCUPIED) == (want == OCCUPIED), (face, t[int(r), int(c)])
+        _, c_in = g.cell(3.075, 0.0)
+        assert t[int(r), int(c_in)] == OCCUPIED
