@@ -7,9 +7,12 @@ from, every beam with a return marks its end cell with ``l_occ`` and the cells t
 the way with ``l_free`` (each cell at most once per scan; a cell that is some beam's end is not also
 freed by another beam), then L is clamped to [l_min, l_max] so the map stays able to change. The
 cells a beam crosses are those of the integer DDA from the robot's cell to the end cell (the end
-cell excluded), the same set Bresenham's algorithm draws. A return is marked ``hit_depth`` (half a
-cell) behind the measured point: a surface on a cell boundary then marks the cell of the obstacle
-it belongs to, not the free cell in front of it. Beams without a return (inf / NaN: a dropout or
+cell excluded; from the robot's true position, so that between cell centres it is the set
+Bresenham's algorithm draws). A return is marked ``hit_depth`` (half a cell) into its obstacle along
+the surface normal from its neighbouring returns: a surface on a cell boundary then marks the cell
+of the obstacle it belongs to, not the free cell in front of it, even when seen at a grazing angle.
+Each cell also keeps the mean of its returns' hit and surface points: the matcher aligns to the
+former, and a face that lies over a centimetre inside a neighbouring cell marks that cell too. Beams without a return (inf / NaN: a dropout or
 nothing within range) say nothing. The grid grows, in whole cells on the 0.05 m lattice, whenever a
 scan reaches past its edge. As a map it is trinary with map_server's thresholds: p > 0.65 occupied,
 p < 0.196 free, else unknown.
@@ -27,6 +30,10 @@ of the lattice scores round the best: candidates weighted by exp(k (s - s_best))
 covariance of their offsets, plus the lattice's own quantisation (step^2 / 12). A match with too
 few points, a map with too few occupied cells, or a best score under ``min_score`` is not trusted:
 the prediction stands, with a covariance that grows with the distance driven unmatched.
+
+The refinement weighs the odometry's prediction as a prior (2 cm, 2 degrees per scan, the points
+counted as correlated), so a direction the scan does not pin (a corridor's axis) keeps the
+prediction's value instead of drifting with the map's quantisation.
 
 **Drift correction**: the mapper keeps the correction T (map <- odom); the prediction for a scan is
 T * odom, the match turns it into the estimate E, and T becomes E * odom^-1, so the odometry's drift
