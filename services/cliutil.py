@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import math
 import sys
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
@@ -213,3 +214,28 @@ def weights_mismatch(path: str | None, part: str, algo: str) -> str | None:
         return (f"{path}: these are {file_algo} {file_part} weights; the {part} --algo {algo} takes "
                 f"{'/'.join(accepted)} weights")
     return None
+
+
+def parse_odom_noise(text: str) -> tuple[float, float]:
+    """``--odom-noise VELOCITY_ERROR,DRIFT_DEG_S`` (0.02,0.5 = 2 % velocity error, 0.5 deg/s heading
+    drift) -> (error, deg/s); a ValueError with a one-line message when it is not that."""
+    parts = [s.strip() for s in text.split(",")]
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        ve, dr = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"--odom-noise must be VELOCITY_ERROR,DRIFT_DEG_S (e.g. 0.02,0.5), got {text!r}") from None
+    if not (math.isfinite(ve) and 0.0 <= ve <= 0.5):
+        raise ValueError(f"--odom-noise: the velocity error must be 0..0.5 (a fraction), got {parts[0]}")
+    if not (math.isfinite(dr) and 0.0 <= dr <= 10.0):
+        raise ValueError(f"--odom-noise: the heading drift must be 0..10 deg/s, got {parts[1]}")
+    return ve, dr
+
+
+def odom_noise_option(text: str) -> tuple[float, float]:
+    """:func:`parse_odom_noise` for a command: a bad value is one line and exit 2."""
+    try:
+        return parse_odom_noise(text)
+    except ValueError as e:
+        fail(str(e))

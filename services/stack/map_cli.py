@@ -16,18 +16,7 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import fail
-
-
-def parse_odom_noise(text: str) -> tuple[float, float]:
-    """``VELOCITY_ERROR,DRIFT_DEG_S`` (0.02,0.5 = 2 % and 0.5 deg/s; 0,0 = off) -> (error, rad/s)."""
-    try:
-        ve, dr = (float(p) for p in text.split(","))
-    except ValueError:
-        fail(f"--odom-noise must be VELOCITY_ERROR,DRIFT_DEG_S (e.g. 0.02,0.5), got {text!r}")
-    if not (math.isfinite(ve) and 0.0 <= ve <= 0.5 and math.isfinite(dr) and 0.0 <= dr <= 10.0):
-        fail(f"--odom-noise: the velocity error must be 0..0.5 and the drift 0..10 deg/s, got {text!r}")
-    return ve, math.radians(dr)
+from services.cliutil import fail, odom_noise_option
 
 
 def register(app: typer.Typer) -> None:
@@ -49,7 +38,8 @@ def register(app: typer.Typer) -> None:
             fail(f"--max-minutes must be positive, got {max_minutes}")
         if out.suffix not in (".yaml", ".yml"):
             fail(f"--out must name a .yaml file, got {out}")
-        ve, drift = parse_odom_noise(odom_noise)
+        ve, drift_deg = odom_noise_option(odom_noise)
+        drift = math.radians(drift_deg)
         png = png or out.with_suffix(".png")
         for p in (out, png, *( [json_out] if json_out else [])):
             if not p.parent.exists() or not p.parent.is_dir():

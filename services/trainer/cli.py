@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
-from services.cliutil import fail
+from services.cliutil import fail, odom_noise_option
 from services.local_controller.core import CONTROLLERS
 from services.trainer.recipe import (
     CURRICULA,
@@ -346,19 +346,8 @@ def _gen_options(world: str, seed: int, world_every: int, sensors: str, noise: s
             "lidar_noise_range": _parse_range("--lidar-noise-range", noise, 0.0, 0.5),
             "lidar_dropout_range": _parse_range("--lidar-dropout-range", dropout, 0.0, 0.5),
             "lidar_bias_range": _parse_range("--lidar-bias-range", bias, -0.5, 0.5)}
-    opts["odom_noise"] = _parse_odom(odom)
+    opts["odom_noise"] = odom_noise_option(odom)
     return opts
-
-
-def _parse_odom(text: str) -> tuple[float, float]:
-    """``VELOCITY_ERROR,DRIFT_DEG_S`` maxima: 0..0.5 (a fraction) and 0..10 deg/s."""
-    try:
-        ve, dr = (float(p) for p in text.split(","))
-    except ValueError:
-        fail(f"--odom-noise must be VELOCITY_ERROR,DRIFT_DEG_S (e.g. 0.02,0.5), got {text!r}")
-    if not (math.isfinite(ve) and 0.0 <= ve <= 0.5 and math.isfinite(dr) and 0.0 <= dr <= 10.0):
-        fail(f"--odom-noise: the velocity error must be 0..0.5 and the drift 0..10 deg/s, got {text!r}")
-    return ve, dr
 
 
 def _check_world(world: str, training: bool = True) -> None:

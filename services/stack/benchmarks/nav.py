@@ -335,18 +335,9 @@ class OdomNoise:
 
     @staticmethod
     def parse(text: str) -> OdomNoise:
-        parts = [s.strip() for s in text.split(",")]
-        try:
-            if len(parts) != 2:
-                raise ValueError
-            ve, dr = float(parts[0]), float(parts[1])
-        except ValueError:
-            raise ValueError(f"--odom-noise must be VELOCITY_ERROR,DRIFT_DEG_S (e.g. 0.02,0.5), got {text!r}") from None
-        if not (math.isfinite(ve) and 0.0 <= ve <= 0.5):
-            raise ValueError(f"--odom-noise: the velocity error must be 0..0.5 (a fraction), got {parts[0]}")
-        if not (math.isfinite(dr) and 0.0 <= dr <= 10.0):
-            raise ValueError(f"--odom-noise: the heading drift must be 0..10 deg/s, got {parts[1]}")
-        return OdomNoise(ve, dr)
+        from services.cliutil import parse_odom_noise
+
+        return OdomNoise(*parse_odom_noise(text))
 
 
 def make_stack(world: str, method: Method, odom_noise: OdomNoise | None = None):
