@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -748,3 +748,56 @@ class Mapper:
 
     def map(self, crop: bool = True) -> GridMap | None:
         return None if self.grid is None else self.grid.to_grid(crop)
+
+
+# ---------------------------------------------------------------------------- localisation
+def grid_from_map(grid: GridMap, cfg: MapperConfig = MapperConfig()) -> LogOddsGrid:
+    """A known map (map_server's trinary cells) as a LogOddsGrid: occupied at l_max, free at l_min,
+    each occupied cell's hit point its centre (all a loaded map can say)."""
+    if abs(grid.resolution - cfg.resolution) > 1e-9:
+        cfg = replace(cfg, resolution=grid.resolution)
+    g = LogOddsGrid(cfg, size=cfg.resolution)
+    g.origin = (float(grid.origin[0]), float(grid.origin[1]))
+    data = np.asarray(grid.data)
+    g.L = np.zeros(data.shape, np.float32)
+    g.L[data == OCCUPIED] = cfg.l_max
+    g.L[data == FREE] = cfg.l_min
+    g.hits = np.zeros(data.shape + (5,), np.float32)
+    r, c = np.nonzero(data == OCCUPIED)
+    x, y = grid.cell_to_world(r, c)
+    g.hits[r, c] = np.stack([x, y, np.ones_like(x), x, y], 1)
+    g.updates = 1
+    g.shape_version += 1
+    return g
+
+
+@dataclass
+class Localizer:
+    """Scan-to-map localisation on a known map: the mapper's matcher against a fixed grid (nothing
+    is added to the map), from an initial pose; publishes what Mapper.update returns."""
+
+    grid: GridMap
+    initial: tuple[float, float, float]
+    # a looser prior than the mapper's: the initial pose is only roughly known (a map is fixed, so
+    # a match cannot drag the reference along with it)
+    cfg: MapperConfig = field(default_factory=lambda: MapperConfig(prior_xy=0.05, prior_theta=math.radians(3.0)))
+
+    def __post_init__(self) -> None:
+        self.map = grid_from_map(self.grid, self.cfg)
+        self.field = LikelihoodField(self.map)
+        self.matcher = ScanMatcher(self.map.cfg)
+        self.correction: tuple[float, float, float] | None = None
+        self.n_matched = 0
+
+    def update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
+               angles: np.ndarray, range_min: float = 0.0) -> Estimate:
+        if self.correction is None:  # the first odometry is at the initial pose
+            self.correction = compose(self.initial, inverse(odom))
+        pred = compose(self.correction, odom)
+        idx, pts, _ = scan_points(ranges, angles, self.map.cfg, range_min)
+        pts = pts[idx % self.map.cfg.beam_stride == 0]
+        m = self.matcher.match(self.field, pred, pts)
+        est = m.pose if m.matched else pred
+        self.n_matched += int(m.matched)
+        self.correction = compose(est, inverse(odom))
+        return Estimate(stamp, est[0], est[1], est[2], np.asarray(m.cov, np.float64), m.matched, m.score)
