@@ -10,8 +10,8 @@ A thin adapter around :class:`core.Mapper`:
 - the map is published latched every ``map_period`` seconds of wall time from the main loop, when it
   changed, so a late subscriber (the planner) fetches the latest;
 - time going back (a sim reset) starts a new map;
-- odometry beyond +-1e4 m is rejected on its key (common/bounds.py), a scan whose ranges and angles
-  disagree is counted as rejected on the scan key; neither stops the node.
+- odometry beyond +-1e4 m and scans outside common/bounds.py's limits are rejected on their key,
+  as is a scan whose ranges and angles disagree; neither stops the node.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.bounds import check_odometry, default_area
+from common.bounds import check_odometry, check_scan, default_area
 from common.keys import Keys
 from common.messages import LaserScan, OccupancyGrid, Odometry, PoseEstimate
 from common.node import Node
@@ -68,7 +68,7 @@ class MapperNode:
         self.map_pub = self.node.latched(keys.map, OccupancyGrid)
         area = default_area()
         self.node.subscribe(keys.odom, Odometry, self._on_odom, QoS.SENSOR, check=lambda m: check_odometry(m, area))
-        self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR)
+        self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR, check=check_scan)
 
     def _on_odom(self, msg: Odometry, key: str) -> None:
         with self._odom_cond:
