@@ -77,13 +77,12 @@ Progress = Callable[[float, float, MapScores | None], None]  # (sim time, max ti
 
 class Explorer:
     def __init__(self, world: str, cfg: ExploreConfig = ExploreConfig()) -> None:
+        from dataclasses import replace
+
         from services.global_planner.core import GlobalPlannerCore, PlannerConfig, make_planner
         from services.local_controller.core import make_controller
         from services.local_controller.follower import WaypointFollower
         from services.sim.core import LidarConfig, OdomNoiseConfig, SimCore, SimRunner
-
-        from dataclasses import replace
-
         from services.sim.world import load_world
 
         self.cfg = cfg

@@ -27,9 +27,18 @@ from tests.conftest import child_env
 from tests.node.test_sim_node import Running, client, collect, wait_for  # noqa: F401 (the fixture)
 
 
+def _wait_until_it_answers_resets(client, keys, timeout: float = 30.0) -> None:  # noqa: F811
+    """A query sent before the sim's queryable is declared gets no reply at all (not an error): on a
+    loaded machine the sim can take seconds to come up, so wait for a sane reset to be answered."""
+    end = time.monotonic() + timeout
+    while not request(client, keys.sim_reset, ResetRequest(seed=0), timeout=1.0):
+        assert time.monotonic() < end, "the sim never answered a reset"
+
+
 def test_resets_outside_the_world_are_counted_and_refused(client, keys, ns):  # noqa: F811
     sim = Running("empty", ["r0"], SimNodeConfig(clock="realtime", rtf=2.0), ns)
     try:
+        _wait_until_it_answers_resets(client, keys)
         for req in (ResetRequest(goal=np.array([1e18, 0.0], np.float32)),
                     ResetRequest(start=np.array([3e38, 0.0, 0.0], np.float32)),
                     ResetRequest(start=np.array([0.0, -1e9], np.float32))):
@@ -57,7 +66,7 @@ def test_hostile_twists_are_counted_dropped_and_a_sane_one_still_drives(client, 
         for tw in evil:
             pub.put(tw)
         stats = sim.node.node.stats.get(keys.cmd_vel)
-        assert wait_for(cond, lambda: stats.rejected >= len(evil), timeout=10.0)
+        assert wait_for(cond, lambda: stats.rejected >= len(evil), timeout=30.0), (stats.received, stats.rejected)
         n = len(odoms)
         assert wait_for(cond, lambda: len(odoms) > n + 5)  # a few ticks later
         assert stats.rejected == len(evil)

@@ -7,8 +7,6 @@ import math
 import threading
 import time
 
-import numpy as np
-
 from common.grid import OCCUPIED, GridMap
 from common.messages import LaserScan, OccupancyGrid, Odometry, PoseEstimate
 from common.transport import Publisher, QoS, Subscriber, ZenohOptions, open_session

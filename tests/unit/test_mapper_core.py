@@ -74,7 +74,7 @@ def test_log_odds_update_hand_computed():
     # a clamped occupied cell becomes free again after enough passes: 3.5 - 0.4 k < -1.41 -> k = 13
     g2 = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
     g2.L[int(r), int(c_hit)] = 3.5
-    for k in range(13):
+    for _ in range(13):
         g2.integrate(pose, np.array([2.0]), np.array([0.0]))  # passes through the old hit
     assert g2.L[int(r), int(c_hit)] == pytest.approx(3.5 - 13 * 0.4)
     assert g2.trinary()[int(r), int(c_hit)] == FREE
@@ -258,7 +258,6 @@ def test_mapper_takes_the_drift_out_of_the_odometry():
 def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
     """A wall face at x = 3.03 covers the cell [3.0, 3.05) in part (the world's raster marks it):
     the mean of the measured surface points shows it; a face at x = 3.0 does not mark [2.95, 3.0)."""
-    pose = (0.0, 0.0, 0.0)
     rng = np.random.default_rng(1)
     for face, cell_x, want in ((3.03, 3.025, OCCUPIED), (3.0, 2.975, FREE)):
         room = (-3.0, -2.0, face, 2.0)

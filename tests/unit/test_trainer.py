@@ -468,7 +468,8 @@ def test_every_card_command_trains_its_weights_config(monkeypatch):
         want = meta["oddpg"] if meta["algo"] == "oddpg" else meta["config"]
         assert algo_cfg == want, (path.name, _diff(algo_cfg, want))
         recorded = {**_card_train_config(card), **meta.get("train", {})}
-        got = {k: getattr(cfg, k) for k in recorded}
+        # ranges are tuples in the config and lists once they went through the metadata's JSON
+        got = {k: list(v) if isinstance(v := getattr(cfg, k), tuple) else v for k in recorded}
         assert got == recorded, (path.name, _diff(got, recorded))
         checked.append(path.stem)
     assert {"oddpg", "ddpg", "dqn", "oddpg_nobc"} <= set(checked)
