@@ -1,0 +1,167 @@
+"""The controller's path from a LaserScan's bytes to the Twist's put, stage by stage (JSON on stdout).
+
+The real objects in one process: the node (:class:`ControllerNode` on a loopback zenoh session with
+no peer, so a put is the encode and zenoh's local work, not the network: that is the raw ping-pong
+of bench/stack.py), its follower, observation builder, mover tracker and shield, and the controller
+(``--algo``, shipped weights). Each stage is timed by wrapping the real method, per scan; the figures
+are the p50 of each stage's time per scan (a stage that does not run on a scan counts 0 for it),
+with the nesting below. The inputs are bench/stack.py's: a 360-beam scan of 4 m returns, odometry
+driving at 0.3 m/s along a straight path, so the follower stays "driving" and the policy runs.
+``--scan random`` uses bench/controller.py's random scans instead (the mover tracker has segments).
+
+    decode, check_scan              what the transport's worker does before the handler (codec, bounds)
+    handle_scan                     the node's handler, all of it
+      odom_for                        the odometry matching the scan (here: already there)
+      step                            WaypointFollower.step
+        push_scan                       bin the beams (common/observation.py)
+        movers                          MoverTracker.update
+        command                         state build + the controller
+          obs_build                       the 124 values
+          act                             Controller.act: PID, actor, Q-filter (critic)
+            pid / actor / critic
+        safety_cap                      front stop + braking cap
+        shield                          MoverShield (and the tracker's lane memory)
+        status                          NavStatus, when due
+      cmd_put                         the Twist: encode + put
+      status_put                      NavStatus, when due
+
+    python bench/controller_path.py [--n 2000] [--algo oddpg] [--scan ring|random]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from bench._util import emit  # noqa: E402
+from bench.transport import _free_endpoint  # noqa: E402
+
+
+class StageTimer:
+    """Wraps methods of live objects; accumulates each label's ns until :meth:`lap` closes a scan."""
+
+    def __init__(self) -> None:
+        self._now: dict[str, int] = defaultdict(int)
+        self.laps: list[dict[str, int]] = []
+
+    def wrap(self, label: str, obj: Any, attr: str) -> None:
+        if obj is None or not hasattr(obj, attr):
+            return  # this controller has no such stage
+        fn = getattr(obj, attr)
+        acc = self._now
+
+        def timed(*a: Any, **k: Any) -> Any:
+            t0 = time.perf_counter_ns()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[label] += time.perf_counter_ns() - t0
+
+        setattr(obj, attr, timed)
+
+    def time(self, label: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter_ns()
+        try:
+            return fn()
+        finally:
+            self._now[label] += time.perf_counter_ns() - t0
+
+    def lap(self, keep: bool) -> None:
+        if keep:
+            self.laps.append(dict(self._now))
+        self._now.clear()
+
+    def p50_us(self, labels: list[str]) -> dict[str, float]:
+        return {k: round(float(np.percentile([lap.get(k, 0) for lap in self.laps], 50)) / 1e3, 1) for k in labels}
+
+
+LABELS = ["decode", "check_scan", "handle_scan", "odom_for", "step", "push_scan", "movers", "command",
+          "obs_build", "act", "pid", "actor", "critic", "safety_cap", "shield", "status", "cmd_put", "status_put",
+          "total"]
+
+
+def instrument(node: Any, t: StageTimer) -> None:
+    f = node.follower
+    ctrl = f.controller
+    t.wrap("handle_scan", node, "_handle_scan")
+    t.wrap("odom_for", node, "_odom_for")
+    t.wrap("cmd_put", node.cmd, "put")
+    t.wrap("status_put", node.status, "put")
+    t.wrap("step", f, "step")
+    t.wrap("push_scan", f.builder, "push_scan")
+    t.wrap("movers", f.tracker, "update")
+    t.wrap("command", f, "_command")
+    t.wrap("obs_build", f.builder, "build")
+    t.wrap("act", ctrl, "act")
+    t.wrap("pid", getattr(ctrl, "pid", None), "track")
+    # the policy's forward passes: the numpy copy at run time (services/local_controller/npmlp.py),
+    # or the torch agent's where a controller has none
+    policy = getattr(ctrl, "policy", None)
+    t.wrap("actor", policy if policy is not None else getattr(ctrl, "agent", None), "act")
+    t.wrap("critic", policy if policy is not None else getattr(ctrl, "agent", None), "q")
+    t.wrap("safety_cap", f, "_safety_cap")
+    t.wrap("shield", f, "_shielded")
+    t.wrap("status", f, "_status")
+
+
+def run(n: int, algo: str, scan_kind: str, warmup: int = 200) -> dict:
+    from common import codec
+    from common import messages as m
+    from common.bounds import check_scan
+    from common.keys import Keys
+    from common.transport import ZenohOptions
+    from services.local_controller.core import make_controller
+    from services.local_controller.node import ControllerNode
+
+    keys = Keys(f"bcp{os.getpid()}")
+    node = ControllerNode(make_controller(algo), ZenohOptions(listen=(_free_endpoint(),)), keys)
+    try:
+        node._on_path(m.Path(0.0, "bench", "bench", "ok", np.array([[0.0, 0.0], [1000.0, 0.0]], np.float32)),
+                      keys.waypoints)
+        rng = np.random.default_rng(0)
+        if scan_kind == "random":
+            bank = rng.uniform(0.3, 12.0, size=(64, 360)).astype(np.float32)
+            bank[:, ::50] = np.inf
+        else:
+            bank = np.full((1, 360), 4.0, np.float32)
+        t = StageTimer()
+        instrument(node, t)
+        for i in range(n + warmup):
+            stamp = 0.1 * (i + 1)
+            scan = m.LaserScan(stamp, i + 1, -math.pi / 2 + math.pi / 720, math.pi / 2 - math.pi / 720,
+                               math.pi / 360, 0.2, 10.0, bank[i % len(bank)])
+            payload = codec.encode(scan)  # the sim's side: not timed
+            node._on_odom(m.Odometry(stamp, 0.03 * i, 0.0, 0.0, 0.3, 0.0), keys.odom)
+            t0 = time.perf_counter_ns()
+            msg = t.time("decode", lambda p=payload: codec.decode(p, m.LaserScan))
+            t.time("check_scan", lambda s=msg: check_scan(s))
+            node._on_scan(msg, keys.laser_scan)
+            t._now["total"] += time.perf_counter_ns() - t0
+            t.lap(i >= warmup)
+        return {"algo": algo, "scan": scan_kind, "n": n, "p50_us": t.p50_us(LABELS),
+                "mean_total_us": round(float(np.mean([lap["total"] for lap in t.laps])) / 1e3, 1),
+                "decisions": node.decisions}
+    finally:
+        node.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--algo", default="oddpg")
+    ap.add_argument("--scan", choices=["ring", "random"], default="ring")
+    a = ap.parse_args()
+    emit(run(a.n, a.algo, a.scan))
+
+
+if __name__ == "__main__":
+    main()
