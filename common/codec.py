@@ -82,8 +82,10 @@ def _check_array(name: str, dtype: np.dtype, ndim: int, cols: int | None, finite
     dtype_str = dtype.str
     itemsize = dtype.itemsize
     is_float = dtype.kind == "f"
+    check_finite = finite and is_float
+    frombuffer, isfinite = np.frombuffer, np.isfinite
 
-    def check(v: Any) -> np.ndarray:
+    def slow(v: Any) -> np.ndarray:
         if type(v) is not dict or len(v) != 3:
             raise DecodeError(f"field {name!r} must be an array map with dtype, shape, data")
         try:
@@ -105,30 +107,58 @@ def _check_array(name: str, dtype: np.dtype, ndim: int, cols: int | None, finite
             raise DecodeError(f"field {name!r} must have {cols} columns, got {shape[-1]}")
         if type(data) is not bytes or len(data) != n * itemsize:
             raise DecodeError(f"field {name!r} data length does not match shape {shape!r} and dtype {dt}")
-        arr = np.frombuffer(data, dtype=dtype).reshape(shape)
-        if finite and is_float and n and not np.isfinite(arr).all():
+        arr = frombuffer(data, dtype).reshape(shape)
+        if check_finite and n and not isfinite(arr).all():
             raise DecodeError(f"field {name!r} has non-finite values")
         return arr
 
+    if ndim != 1:
+        return slow
+
+    def check(v: Any) -> np.ndarray:
+        # the common case (a 1-D array, as every scan's ranges) in a few tests; anything unusual
+        # takes the full checks above, which raise the precise error
+        if type(v) is dict and len(v) == 3:
+            shape, data = v.get("shape"), v.get("data")
+            if (type(shape) is list and len(shape) == 1 and type(data) is bytes and v.get("dtype") == dtype_str
+                    and type(n := shape[0]) is int and 0 <= n <= MAX_ARRAY_ELEMENTS
+                    and len(data) == n * itemsize and (cols is None or n == cols)):
+                arr = frombuffer(data, dtype)
+                if check_finite and n and not isfinite(arr).all():
+                    raise DecodeError(f"field {name!r} has non-finite values")
+                return arr
+        return slow(v)
+
     return check
+
+
+def _kind(f: dataclasses.Field) -> str:
+    if "array" in f.metadata:
+        return "array"
+    for kind, t in (("float", float), ("int", int), ("str", str), ("bytes", bytes)):
+        if f.type in (kind, t):
+            return kind
+    raise TypeError(f"unsupported field type {f.type!r}")  # pragma: no cover - an error in messages.py
 
 
 def _plan(cls: type[Message]) -> tuple[tuple[str, Callable[[Any], Any]], ...]:
     plan = []
     for f in dataclasses.fields(cls):
         meta = f.metadata
-        if "array" in meta:
+        try:
+            kind = _kind(f)
+        except TypeError as e:  # pragma: no cover - a programming error in messages.py
+            raise TypeError(f"{cls.__name__}.{f.name}: {e}") from None
+        if kind == "array":
             checker = _check_array(f.name, *meta["array"])
-        elif f.type in ("float", float):
+        elif kind == "float":
             checker = _check_float(f.name)
-        elif f.type in ("int", int):
+        elif kind == "int":
             checker = _check_int(f.name)
-        elif f.type in ("str", str):
+        elif kind == "str":
             checker = _check_str(f.name, meta.get("choice"))
-        elif f.type in ("bytes", bytes):
+        else:
             checker = _check_bytes(f.name)
-        else:  # pragma: no cover - a programming error in messages.py
-            raise TypeError(f"{cls.__name__}.{f.name}: unsupported field type {f.type!r}")
         plan.append((f.name, checker))
     return tuple(plan)
 
@@ -136,6 +166,86 @@ def _plan(cls: type[Message]) -> tuple[tuple[str, Callable[[Any], Any]], ...]:
 _PLANS = {cls: _plan(cls) for cls in BY_TYPE.values()}
 _ARRAY_FIELDS = {cls: tuple(n for n, _ in _PLANS[cls] if "array" in cls.__dataclass_fields__[n].metadata)
                  for cls in _PLANS}
+
+
+# ---------------------------------------------------------------------------- compiled fast paths
+# A LaserScan's eight fields through the generic loops above cost more than msgpack itself (a
+# checker call, a metadata lookup and a dataclass __init__ per field). So each class also gets an
+# encoder and a decoder written out for its fields, as dataclasses writes __init__: the common case
+# is a few inline type tests, and anything unusual falls back to the generic checkers, which raise
+# the same errors in the same order. tests/unit/test_codec.py holds both paths to the same bytes
+# and the same errors.
+
+_PLAIN = frozenset({float, int, str, bytes, bool})
+
+
+def _compile_to_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
+    env: dict[str, Any] = {"ndarray": np.ndarray, "np_generic": np.generic, "_array_map": _array_map,
+                           "PLAIN": _PLAIN, "T": cls.TYPE, "V": cls.VERSION}
+    lines = ["def to_map(msg):", "    g = msg.__dict__"]
+    items = ['"_type": T', '"_v": V']
+    for i, (name, _) in enumerate(_PLANS[cls]):
+        meta = cls.__dataclass_fields__[name].metadata
+        if "array" in meta:
+            dtype = meta["array"][0]
+            env[f"dt{i}"] = dtype
+            lines += [f"    a = g[{name!r}]",
+                      f"    if type(a) is ndarray and a.ndim and a.dtype == dt{i} and a.flags.c_contiguous:",
+                      f"        x{i} = {{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}",
+                      "    else:",
+                      f"        x{i} = _array_map(a, dt{i})"]
+        else:
+            lines += [f"    x{i} = g[{name!r}]",
+                      f"    if type(x{i}) not in PLAIN and isinstance(x{i}, np_generic):",
+                      f"        x{i} = x{i}.item()"]
+        items.append(f"{name!r}: x{i}")
+    lines.append("    return {" + ", ".join(items) + "}")
+    exec("\n".join(lines), env)  # noqa: S102 - our own field names, as dataclasses does
+    return env["to_map"]
+
+
+def _compile_build(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
+    plan = _PLANS[cls]
+    env: dict[str, Any] = {"cls": cls, "READS": cls.READS, "slow": _build, "new": object.__new__,
+                           "DecodeError": DecodeError, "MAX_STRING": MAX_STRING}
+    names = [name for name, _ in plan]
+    xs = [f"x{i}" for i in range(len(plan))]
+    lines = ["def build(d):",
+             "    v = d.get('_v')",
+             "    if type(v) is not int or v not in READS:",
+             "        return slow(cls, d)",  # raises the version error
+             "    try:",
+             f"        {', '.join(xs) + ','} = {', '.join(f'd[{n!r}]' for n in names) + ','}",
+             "    except KeyError:",
+             "        return slow(cls, d)"]  # an older version's default, or the missing field's error
+    for i, (name, check) in enumerate(plan):
+        env[f"c{i}"] = check
+        meta = cls.__dataclass_fields__[name].metadata
+        kind = _kind(cls.__dataclass_fields__[name])
+        x = f"x{i}"
+        if kind == "array":
+            lines.append(f"    {x} = c{i}({x})")
+            continue
+        if kind == "float":  # x - x is 0.0 for a finite float only (inf and nan give nan)
+            test = f"type({x}) is not float or {x} - {x} != 0.0"
+        elif kind == "str":
+            test = f"type({x}) is not str or len({x}) > MAX_STRING"
+            if meta.get("choice") is not None:
+                env[f"ch{i}"] = meta["choice"]
+                test += f" or {x} not in ch{i}"
+        else:
+            test = f"type({x}) is not {kind}"
+        lines += [f"    if {test}:", f"        {x} = c{i}({x})"]  # converts (an int for a float) or raises
+    lines += ["    obj = new(cls)",  # a frozen dataclass's __init__ only sets the fields: set them at once
+              f"    obj.__dict__.update({', '.join(f'{n}={x}' for n, x in zip(names, xs))})"]
+    if hasattr(cls, "__post_init__"):
+        env["post"] = cls.__post_init__
+        env["T"] = cls.TYPE
+        lines += ["    try:", "        post(obj)", "    except (ValueError, TypeError) as e:",
+                  "        raise DecodeError(f'{T}: {e}') from None"]
+    lines.append("    return obj")
+    exec("\n".join(lines), env)  # noqa: S102
+    return env["build"]
 
 
 # ---------------------------------------------------------------------------- encode
@@ -146,7 +256,8 @@ def _array_map(a: np.ndarray, dtype: np.dtype) -> dict[str, Any]:
     return {"dtype": dtype.str, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def to_map(msg: Message) -> dict[str, Any]:
+def _to_map_generic(msg: Message) -> dict[str, Any]:
+    """The reference encoder the compiled ones must match (tests compare them)."""
     cls = type(msg)
     d: dict[str, Any] = {"_type": cls.TYPE, "_v": cls.VERSION}
     fields = cls.__dataclass_fields__
@@ -160,8 +271,12 @@ def to_map(msg: Message) -> dict[str, Any]:
     return d
 
 
+def to_map(msg: Message) -> dict[str, Any]:
+    return _TO_MAP[type(msg)](msg)
+
+
 def encode(msg: Message) -> bytes:
-    return msgpack.packb(to_map(msg), use_bin_type=True)
+    return msgpack.packb(_TO_MAP[type(msg)](msg), use_bin_type=True)
 
 
 # ---------------------------------------------------------------------------- decode
@@ -204,7 +319,7 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     t = d.get("_type")
     if t != expected.TYPE:
         raise DecodeError(f"expected {expected.TYPE}, got _type {t!r}")
-    return _build(expected, d)
+    return _BUILD[expected](d)
 
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
@@ -214,7 +329,11 @@ def decode_any(payload: bytes | bytearray | memoryview) -> Message:
     cls = BY_TYPE.get(t) if type(t) is str else None
     if cls is None:
         raise DecodeError(f"unknown _type {t!r}")
-    return _build(cls, d)
+    return _BUILD[cls](d)
+
+
+_TO_MAP = {cls: _compile_to_map(cls) for cls in _PLANS}
+_BUILD = {cls: _compile_build(cls) for cls in _PLANS}
 
 
 def to_jsonable(msg: Message, max_items: int = 16) -> dict[str, Any]:

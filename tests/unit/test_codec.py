@@ -154,3 +154,44 @@ def test_a_v3_reader_accepts_v1_and_v2_twists_and_checks_the_field_v2_added():
         codec.decode(pack({**d, "source": "someone"}), m.Twist)
     with pytest.raises(codec.DecodeError, match="lacks field 'seq'"):  # v1 fields stay required
         codec.decode(pack({k: x for k, x in v1.items() if k != "seq"}), m.Twist)
+
+
+def _outcome(fn, *args):
+    try:
+        return "ok", fn(*args)
+    except codec.DecodeError as e:
+        return "error", str(e)
+
+
+_ODD_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 2**40), st.floats(allow_nan=True),
+                        st.text(max_size=5), st.binary(max_size=8), st.lists(st.integers(-1, 4), max_size=3),
+                        st.sampled_from(["<f4", "<f8", "|u1", "teleop", "pid", "reached", "idle"]),
+                        st.dictionaries(st.sampled_from(["dtype", "shape", "data", "x"]),
+                                        st.one_of(st.sampled_from(["<f4", "|u1"]), st.lists(st.integers(-1, 4), max_size=2),
+                                                  st.binary(max_size=16)), max_size=4))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=any_message, data=st.data())
+def test_compiled_codec_paths_match_the_generic_ones(msg, data):
+    # the same bytes out, and for a map with odd fields the same message or the same error
+    assert pack(codec.to_map(msg)) == pack(codec._to_map_generic(msg))
+    d = codec.to_map(msg)
+    for _ in range(data.draw(st.integers(1, 3))):
+        name = data.draw(st.sampled_from(sorted(d)))
+        if data.draw(st.booleans()):
+            d.pop(name, None)
+        else:
+            d[name] = data.draw(_ODD_VALUES)
+    cls = type(msg)
+    fast, slow = _outcome(codec._BUILD[cls], dict(d)), _outcome(codec._build, cls, dict(d))
+    assert fast == slow
+
+
+def test_compiled_encoder_takes_numpy_scalars_and_unusual_arrays_as_the_generic_one():
+    msgs = [m.Odometry(np.float32(1.5), np.float64(2.0), 3, 0.5, 0.1, -0.2),
+            scan(seq=np.int64(4), ranges=np.arange(6, dtype=np.float64)[::2]),  # float64, strided
+            scan(ranges=[1.0, 2.0])]  # a list
+    for msg in msgs:
+        assert pack(codec.to_map(msg)) == pack(codec._to_map_generic(msg))
+        assert codec.decode(codec.encode(msg), type(msg)) == codec.decode(pack(codec._to_map_generic(msg)), type(msg))
