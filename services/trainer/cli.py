@@ -87,6 +87,12 @@ def register(app: typer.Typer) -> None:
             help="generated worlds: fixed evaluation worlds per generated family")] = _LOOP.eval_worlds,
         goal_max_distance: Annotated[float, typer.Option(
             help="generated worlds: farthest target (m, straight line)")] = _LOOP.goal_max_distance,
+        envs: Annotated[int, typer.Option(
+            help="robots stepped together in one vector env (one batched cast, one policy forward per step)")]
+            = _LOOP.envs,
+        updates_per_step: Annotated[float | None, typer.Option(
+            help="gradient updates per vector step (all --envs robots); default --utd, so the update-to-data "
+                 "ratio is --utd / --envs; giving --utd alone keeps that ratio", show_default=False)] = None,
         quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     ) -> None:
         """Train a local controller in-process (actor + learner) on AgvNavEnv; prints the final evaluation JSON.
@@ -96,6 +102,7 @@ def register(app: typer.Typer) -> None:
         if algo not in LOCAL_ALGOS:
             fail(f"--algo must be one of {', '.join(LOCAL_ALGOS)}, got {algo!r}")
         loop = {"utd": utd} if utd is not None else {}
+        loop.update(_vector_options(envs, utd, updates_per_step))
         if steps <= 0 or max_minutes <= 0 or (utd is not None and utd <= 0) or batch_size <= 0:
             fail("--steps, --max-minutes, --utd and --batch-size must be positive")
         if time_penalty < 0 or proximity_penalty < 0:
@@ -348,6 +355,23 @@ def _gen_options(world: str, seed: int, world_every: int, sensors: str, noise: s
             "lidar_bias_range": _parse_range("--lidar-bias-range", bias, -0.5, 0.5)}
     opts["odom_noise"] = odom_noise_option(odom)
     return opts
+
+
+def _vector_options(envs: int, utd: float | None, per_step: float | None) -> dict[str, Any]:
+    """--envs and the update schedule (LocalTrainConfig fields): updates per vector step, from
+    --updates-per-step, or from a given --utd (that ratio kept: utd x envs per vector step)."""
+    if envs < 1:
+        fail(f"--envs must be >= 1, got {envs}")
+    if per_step is not None and not (math.isfinite(per_step) and per_step > 0):
+        fail(f"--updates-per-step must be positive, got {per_step}")
+    if envs == 1 and per_step is None:
+        return {}
+    if utd is not None and per_step is None:
+        per_step = utd * envs
+    elif utd is not None and not math.isclose(per_step, utd * envs):
+        fail(f"--utd {utd:g} with --envs {envs} is {utd * envs:g} updates per vector step, "
+             f"not --updates-per-step {per_step:g}: give one of them")
+    return {"envs": envs, **({"updates_per_step": per_step} if per_step is not None else {})}
 
 
 def _check_world(world: str, training: bool = True) -> None:

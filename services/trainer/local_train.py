@@ -19,8 +19,17 @@ progress display separates, over the last :data:`WINDOW` training episodes:
 The periodic and final evaluations (no exploration, fixed targets) are labelled with the controller
 they ran and their number of targets, so they are not read as the training rates.
 
-Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome, pid_share; per
-interval: losses, PID share, steps/s, the window's rates; per evaluation: rates), ``weights.safetensors``
+N robots (``envs`` > 1, ``agv train local --envs N``): the actor steps an :class:`AgvNavVectorEnv`
+(services/trainer/vector.py) and the policy acts on the N observations in one forward, with a PID
+tracker and a noise process per robot (policies.batch_policy). The learner does ``updates_per_step``
+updates per vector step (default ``utd``), so the update-to-data ratio is that over N
+(:func:`update_ratio`); ``chunk`` stays in env steps (whole vector steps, at least one). One robot runs
+the single-env actor, as before ``envs`` existed.
+
+Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome, pid_share, and
+its robot with N; per interval: losses, PID share, steps/s since the start (``sps``), the interval's env
+steps/s and updates/s over its training time, evaluations left out (``env_sps``, ``updates_per_s``,
+``train_s``), the window's rates; per evaluation: rates), ``weights.safetensors``
 (best), ``last.safetensors``, ``eval.json`` (final evaluation). The weights' metadata carries the loop's
 config and the algorithm options, so a file says how it was trained.
 """
@@ -126,10 +135,11 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
     import torch
 
     from services.sim.env import RewardConfig
-    from services.trainer.actor import Actor
+    from services.trainer.actor import Actor, VectorActor
     from services.trainer.algos import LOCAL_ALGOS, load_init, read_init
     from services.trainer.envs import reset_options
     from services.trainer.learner import Learner, LearnerConfig
+    from services.trainer.policies import batch_policy
 
     torch.set_num_threads(1)
     init = read_init(Path(cfg.init), cfg.algo) if cfg.init else None  # a bad file fails before anything starts
@@ -141,13 +151,16 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
     low, high = env.action_space.low, env.action_space.high
     parts = LOCAL_ALGOS[cfg.algo](obs_dim, low, high, cfg.seed, cfg.steps, batch_size=cfg.batch_size, **opts)
     learner = Learner(parts.rule, obs_dim, parts.act_dim,
-                      LearnerConfig(batch_size=cfg.batch_size, warmup=cfg.warmup, utd=cfg.utd), cfg.seed)
+                      LearnerConfig(batch_size=cfg.batch_size, warmup=cfg.warmup, utd=update_ratio(cfg)), cfg.seed)
+    # one robot: the single-env actor, exactly as before --envs; N: one batched policy call per vector step
+    policy: Any = _WhoActed(parts.policy) if cfg.envs == 1 else batch_policy(parts.policy, cfg.envs)
     if init is not None:
         load_init(parts, init, Path(cfg.init))
-        parts.policy.load(learner.weights())
-    policy = _WhoActed(parts.policy)
-    actor = Actor(env, policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
-                  reset_options=lambda rng: reset_options(cfg.starts), n_step=parts.n_step)
+        policy.load(learner.weights())
+    actor_cls = Actor if cfg.envs == 1 else VectorActor
+    actor = actor_cls(env, policy, "a0", batch_size=cfg.chunk, seed=cfg.seed,
+                      reset_options=lambda rng: reset_options(cfg.starts), n_step=parts.n_step)
+    rates = _Rates()
     jl = JsonlLog(out / "log.jsonl")
     jl.write("config", algo=cfg.algo, train=asdict(cfg), algo_config=parts.config, extra=opts)
     if hasattr(eval_env, "names"):  # training across generated worlds: the fixed evaluation set
@@ -165,8 +178,10 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
         nonlocal best
         ck = out / "last.safetensors"
         parts.save(ck, {"step": step, **meta})
+        t_eval = time.monotonic()
         s = _evaluate(eval_env, cfg.algo, ck, cfg.eval_episodes, cfg.eval_seed + 50_000,
                       screen.task(f"evaluating step {step}", cfg.eval_episodes, transient=True))
+        rates.pause(time.monotonic() - t_eval)
         jl.write("eval", step=step, wall=time.monotonic() - t0, **s)
         screen.evaluated(step, s)
         if s["success_rate"] > best[0]:
@@ -186,16 +201,18 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
             if actor.steps % cfg.sync_every < cfg.chunk and learner.ready:
                 policy.load(learner.weights())
             for ep, info in zip(o.episodes, o.infos, strict=True):
-                guided = policy.episode_guided(ep.length)
+                guided = policy.episode_guided(ep.length) if cfg.envs == 1 else info["guided_steps"]
                 recent.append((ep.outcome, ep.length, guided))
+                robot = {"robot": info["robot"]} if cfg.envs > 1 else {}
                 jl.write("episode", episode=ep.episode, step=actor.steps, ret=ep.ret, steps=ep.length,
                          outcome=ep.outcome, pid_share=guided / ep.length, version=ep.policy_version,
-                         wall=time.monotonic() - t0, **_world_fields(info))
+                         wall=time.monotonic() - t0, **robot, **_world_fields(info))
             if actor.steps >= next_log:
                 next_log += cfg.log_every
                 wall = time.monotonic() - t0
                 w = window_stats(list(recent))
                 jl.write("interval", step=actor.steps, wall=wall, sps=actor.steps / wall,
+                         **rates.interval(actor.steps, learner.updates),
                          losses={k: v / max(1, n_loss) for k, v in loss_sums.items()},
                          **policy.pop_stats(), **learner.stats(), success_recent=w["success"],
                          actor_led_success_recent=w["actor_led_success"], pid_share_recent=w["pid_share"])
@@ -203,7 +220,7 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
             if actor.steps >= next_eval:
                 next_eval += cfg.eval_every
                 evaluate(actor.steps)
-            screen.training(actor.steps, actor.episode, window_stats(list(recent)))
+            screen.training(actor.steps, actor.episode, window_stats(list(recent)), rates.last)
         wall = time.monotonic() - t0
         if best[1] == 0:  # no periodic evaluation yet: the last weights are the only candidate
             parts.save(out / "last.safetensors", {"step": actor.steps, **meta})
@@ -230,10 +247,52 @@ def make_envs(cfg: LocalTrainConfig, reward: Any) -> tuple[Any, Any]:
     from services.trainer.envs import make_env
     from services.trainer.worlds import make_eval_env, make_train_env, uses_schedule
 
-    if uses_schedule(cfg.world):
-        return make_train_env(cfg, reward), make_eval_env(cfg, reward)
-    return (make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward),
-            make_env(cfg.world, cfg.goals, reward=reward))
+    if cfg.envs > 1:
+        from services.trainer.vector import make_vector_env
+
+        train_env = make_vector_env(cfg, reward)
+    elif uses_schedule(cfg.world):
+        train_env = make_train_env(cfg, reward)
+    else:
+        train_env = make_env(cfg.world, cfg.goals, random_start=cfg.starts == "random", reward=reward)
+    eval_env = make_eval_env(cfg, reward) if uses_schedule(cfg.world) else make_env(cfg.world, cfg.goals, reward=reward)
+    return train_env, eval_env
+
+
+def updates_per_vector_step(cfg: LocalTrainConfig) -> float:
+    """Gradient updates per vector step (one step of all ``cfg.envs`` robots): ``updates_per_step``, or
+    ``utd`` where it is not set (one robot: ``utd`` per env step, as before ``--envs``)."""
+    return cfg.utd if cfg.updates_per_step is None else cfg.updates_per_step
+
+
+def update_ratio(cfg: LocalTrainConfig) -> float:
+    """Updates per env step (the learner's update-to-data ratio): per vector step over the robots, so
+    with a fixed count per vector step (Stable-Baselines3's train_freq / gradient_steps with n_envs) the
+    ratio falls as 1 / envs. One robot and no ``updates_per_step``: ``utd`` itself, the same float."""
+    if cfg.envs == 1 and cfg.updates_per_step is None:
+        return cfg.utd
+    return updates_per_vector_step(cfg) / cfg.envs
+
+
+class _Rates:
+    """Env steps/s and updates/s per log interval, over training time only (evaluations paused out)."""
+
+    def __init__(self) -> None:
+        self.t = time.monotonic()
+        self.steps = self.updates = 0
+        self.paused = 0.0
+        self.last: dict[str, float] = {}
+
+    def pause(self, seconds: float) -> None:
+        self.paused += seconds
+
+    def interval(self, steps: int, updates: int) -> dict[str, float]:
+        now = time.monotonic()
+        dt = max(1e-9, now - self.t - self.paused)
+        self.last = {"env_sps": (steps - self.steps) / dt, "updates_per_s": (updates - self.updates) / dt,
+                     "train_s": dt}
+        self.t, self.steps, self.updates, self.paused = now, steps, updates, 0.0
+        return self.last
 
 
 def _world_fields(info: dict[str, Any]) -> dict[str, Any]:
@@ -307,10 +366,13 @@ class _Screen:
         self.live = Live(Group(self.progress, self.lines), console=Console(stderr=True), refresh_per_second=2)
         self.live.start()
 
-    def training(self, steps: int, episodes: int, w: dict[str, float]) -> None:
+    def training(self, steps: int, episodes: int, w: dict[str, float], rates: dict[str, float] | None = None) -> None:
         if not self.live:
             return
-        self.progress.update(self.train_task, completed=steps, info=f"ep {episodes}")
+        info = f"ep {episodes}"
+        if rates:
+            info += f" | {rates['env_sps']:.0f} env steps/s, {rates['updates_per_s']:.0f} updates/s"
+        self.progress.update(self.train_task, completed=steps, info=info)
         if w["episodes"]:
             text = f"train, last {w['episodes']} ep (exploring): reached {w['success']:.0%}"
             if self.algo == "oddpg":

@@ -67,6 +67,11 @@ class LocalTrainConfig:
     curriculum_steps: int = 100_000  # env steps over which open-to-narrow reaches the full ranges
     eval_worlds: int = 8          # fixed generated evaluation worlds per generated family named
     goal_max_distance: float = 4.0  # m, straight line: drawn worlds' targets (a waypoint's reach, not a maze)
+    # `--envs N` (services/trainer/vector.py): robots stepped together in one AgvNavVectorEnv; 1 = the
+    # single-env actor. The learner does updates_per_step updates per vector step (None: utd), so the
+    # update-to-data ratio is updates_per_step / envs (Stable-Baselines3's gradient_steps with n_envs)
+    envs: int = 1
+    updates_per_step: float | None = None
 
     @classmethod
     def for_algo(cls, algo: str, **kw: Any) -> LocalTrainConfig:

@@ -36,7 +36,7 @@ SOURCES = {  # where each algorithm is implemented
 _LOOP_FLAGS = ("steps", "world", "max_minutes", "utd", "batch_size", "eval_every", "eval_episodes", "final_eval",
                "goals", "starts", "time_penalty", "proximity_penalty", "init", "world_every", "sensors",
                "lidar_noise_range", "lidar_dropout_range", "lidar_bias_range", "odom_noise", "curriculum",
-               "curriculum_steps", "eval_worlds", "goal_max_distance")
+               "curriculum_steps", "eval_worlds", "goal_max_distance", "envs", "updates_per_step")
 
 
 def what_runs(algo: str, meta: dict[str, Any]) -> str:

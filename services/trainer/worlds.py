@@ -137,13 +137,15 @@ def generate_drawn(item: Item, seed: int, p: float, rng: np.random.Generator) ->
 class WorldSchedule:
     """Which world block b (episodes b*K .. b*K+K-1) of a training seed runs in."""
 
-    def __init__(self, items: list[Item], seed: int) -> None:
+    def __init__(self, items: list[Item], seed: int, robot: int = 0) -> None:
         if not items:
             raise ValueError("no worlds")
         self.items, self.seed = items, int(seed)
+        # `--envs N`: robot i > 0 draws its own worlds, sensors and starts (robot 0's keys are a lone robot's)
+        self.robot_key: tuple[int, ...] = (int(robot),) if robot else ()
 
     def world(self, block: int, progress: float) -> tuple[str, World]:
-        rng = np.random.default_rng([TRAIN_WORLD_STREAM, self.seed, int(block)])
+        rng = np.random.default_rng([TRAIN_WORLD_STREAM, self.seed, int(block), *self.robot_key])
         item = self.items[int(rng.integers(len(self.items)))]
         if item.family is None:
             return item.name, load_world(item.name)
@@ -214,11 +216,17 @@ class TrainWorlds:
         return min(1.0, self.steps / self.curriculum_steps) if self.curriculum_steps > 0 else 1.0
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        obs, info = self.env.reset(seed=seed, options=self.prepare(options))
+        return obs, self._tag(info)
+
+    def prepare(self, options: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The next episode's world (swapped on the env when its block starts), sensors and start: the
+        reset options that go with them. ``reset`` resets the env with them; a vector env's robot too."""
         if self.episodes % self.every == 0:
             self.world_name, world = self.schedule.world(self.episodes // self.every, self.progress)
             self.env.set_world(world)
             self.swaps += 1
-        key = [self.schedule.seed, self.episodes]
+        key = [self.schedule.seed, self.episodes, *self.schedule.robot_key]
         opts = dict(options or {})
         if self.sensors is not None:
             self.drawn = self.sensors.draw(np.random.default_rng([SENSOR_STREAM, *key]))
@@ -227,8 +235,7 @@ class TrainWorlds:
         start = procgen.valid_starts(self.env.world, 1, np.random.default_rng([START_STREAM, *key]))[0]
         opts["start"] = [float(v) for v in start]  # the world's start region, not the origin
         self.episodes += 1
-        obs, info = self.env.reset(seed=seed, options=opts)
-        return obs, self._tag(info)
+        return opts
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
         obs, rew, term, trunc, info = self.env.step(action)
