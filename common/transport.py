@@ -12,6 +12,7 @@ decodes, validates and calls the user's handler.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -302,13 +303,20 @@ class Publisher(Generic[M]):
         self.key = key
         self.msg_type = msg_type
         self.stats = stats or Stats()
+        self._counts: KeyStats | None = None  # this key's counters, from the first put on
         self._pub = session.declare_publisher(key, **_publisher_kwargs(qos))
 
     def put(self, msg: M) -> None:
         if type(msg) is not self.msg_type:
             raise TypeError(f"{self.key} carries {self.msg_type.__name__}, not {type(msg).__name__}")
         self._pub.put(codec.encode(msg))
-        self.stats.published(self.key)
+        self._count_published()
+
+    def _count_published(self) -> None:
+        counts = self._counts
+        if counts is None:
+            counts = self._counts = self.stats.get(self.key)
+        counts.published += 1
 
     def wait_matched(self, timeout: float = 5.0) -> bool:
         """Block until a subscriber matches this publisher (or the timeout passes)."""
@@ -376,8 +384,14 @@ class Subscriber(Generic[M]):
         self.stats = stats or Stats()
         self._handler = handler
         self._raw = raw
-        self._lock = threading.Lock()  # the fetch thread and the worker never run the handler at once
-        self._delivered = threading.Event()  # something arrived: the fetch of a latched value stops
+        self._counts: KeyStats | None = None  # created by the first message, as Stats does
+        self._decode: Callable[[bytes], Any] = (
+            functools.partial(codec.decode, expected=msg_type) if msg_type else codec.decode_any)
+        # while a fetch_latest query runs, it and the worker take turns (a lock) and the first
+        # delivery stops it (an Event); once it has ended (or with no fetch) a message costs neither
+        self._fetching = fetch_latest
+        self._lock = threading.Lock()
+        self._delivered = threading.Event()
         self._closed = threading.Event()
         channel = zenoh.handlers.RingChannel(1) if qos is QoS.SENSOR else zenoh.handlers.FifoChannel(10_000)
         self._sub = session.declare_subscriber(key, channel)
@@ -388,14 +402,23 @@ class Subscriber(Generic[M]):
             threading.Thread(target=self._fetch, args=(session,), daemon=True).start()
 
     def _run(self, handler: zenoh.Handler) -> None:
+        recv, on_item, with_source = handler.recv, self._on_item, self._with_source
         while True:
             try:
-                sample = handler.recv()
+                sample = recv()
             except zenoh.ZError:  # undeclared: the channel is closed
                 return
-            info = sample.source_info
-            self._deliver(str(sample.key_expr), sample.payload.to_bytes(),
-                          str(info.source_id.zid) if info is not None and info.source_id is not None else None)
+            source = None
+            if with_source:
+                info = sample.source_info
+                source = str(info.source_id.zid) if info is not None and info.source_id is not None else None
+            if self._fetching:
+                self._deliver(str(sample.key_expr), sample.payload.to_bytes(), source)
+                continue
+            try:
+                on_item(str(sample.key_expr), sample.payload.to_bytes(), source)
+            except Exception:
+                log.exception("handler on %s failed; the service goes on", self.key)
 
     def _fetch(self, session: zenoh.Session) -> None:
         """Query the latched value until one arrives, by the query or by the subscription.
@@ -403,19 +426,23 @@ class Subscriber(Generic[M]):
         The publisher may not be up yet (services start in any order) and a one-shot query would
         then miss a value that is published only once (the map), so retry with a growing pause.
         """
-        pause = 0.25
-        while not self._closed.is_set() and not self._delivered.is_set():
-            try:
-                for reply in session.get(self.key, timeout=2.0):
-                    if reply.ok is not None and not self._delivered.is_set():  # a live sample is newer
-                        rid = reply.replier_id
-                        self._deliver(str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
-                                      str(rid.zid) if rid is not None else None)
-            except Exception as e:  # the session closed while fetching
-                log.debug("fetch of %s ended: %s", self.key, e)
-                return
-            self._closed.wait(pause)
-            pause = min(2 * pause, 2.0)
+        try:
+            pause = 0.25
+            while not self._closed.is_set() and not self._delivered.is_set():
+                try:
+                    for reply in session.get(self.key, timeout=2.0):
+                        if reply.ok is not None and not self._delivered.is_set():  # a live sample is newer
+                            rid = reply.replier_id
+                            self._deliver(str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
+                                          str(rid.zid) if rid is not None else None)
+                except Exception as e:  # the session closed while fetching
+                    log.debug("fetch of %s ended: %s", self.key, e)
+                    return
+                self._closed.wait(pause)
+                pause = min(2 * pause, 2.0)
+        finally:
+            with self._lock:  # the worker's next message skips the lock (this thread delivers no more)
+                self._fetching = False
 
     def _deliver(self, key: str, payload: bytes, source: str | None = None) -> None:
         with self._lock:
@@ -426,12 +453,18 @@ class Subscriber(Generic[M]):
                 log.exception("handler on %s failed; the service goes on", key)
 
     def _on_item(self, key: str, payload: bytes, source: str | None = None) -> None:
-        self.stats.received(key)
+        counts = self._counts
+        if counts is not None and key == self.key:
+            counts.received += 1
+        else:
+            self.stats.received(key)
+            if key == self.key:  # not a wildcard's match: look this key's counters up once
+                self._counts = self.stats.get(key)
         if self._raw:
             self._handler(payload, key)  # type: ignore[arg-type]
             return
         try:
-            msg = codec.decode(payload, self.msg_type) if self.msg_type else codec.decode_any(payload)
+            msg = self._decode(payload)
         except codec.DecodeError as e:
             self.stats.rejected(key, e)
             return
@@ -466,7 +499,7 @@ class LatchedPublisher(Publisher[M]):
         self._latest = codec.encode(msg)
         self._sn += 1
         self._pub.put(self._latest, source_info=zenoh.SourceInfo(self._pub.id, self._sn))
-        self.stats.published(self.key)
+        self._count_published()
 
     def _answer(self, query: zenoh.Query) -> None:
         try:

@@ -17,6 +17,7 @@ from common.transport import (
     Publisher,
     QoS,
     Queryable,
+    Stats,
     Subscriber,
     ZenohOptions,
     build_config,
@@ -179,3 +180,32 @@ def test_fetch_latest_retries_until_the_latched_publisher_is_up(session_pair, ke
     assert len(served) == n, "the subscriber kept querying after it had the value"
     sub.close()
     q.close()
+
+
+def test_counters_per_key_for_exact_and_wildcard_subscribers(session_pair, ns):
+    """Every reliable message arrives in order; a bad payload is counted (received and rejected) under
+    the key it came on, for an exact key and for a wildcard's match, and the handler never sees it."""
+    a, b = session_pair
+    key = f"{ns}/cmd/r0"
+    exact, wild = Inbox(), Inbox()
+    stats = Stats()
+    subs = [Subscriber(b, key, m.Twist, exact, QoS.EXPERIENCE, stats=stats),
+            Subscriber(b, f"{ns}/cmd/*", m.Twist, wild, QoS.EXPERIENCE, stats=Stats())]
+    pub = Publisher(a, key, m.Twist, QoS.EXPERIENCE)
+    assert pub.wait_matched(10.0)
+    time.sleep(0.2)
+    n = 300
+    for i in range(n):
+        pub.put(m.Twist(float(i), 0.1, 0.0, i))
+    a.put(key, b"\x81\xa1a", congestion_control=zenoh.CongestionControl.BLOCK)  # not a Twist
+    pub.put(m.Twist(float(n), 0.1, 0.0, n))
+    for inbox in (exact, wild):
+        assert [g.seq for _, g in inbox.wait(n + 1, timeout=15.0)] == list(range(n + 1))
+    assert wait_until(lambda: stats.get(key).rejected == 1)
+    assert stats.snapshot() == {key: {"received": n + 2, "rejected": 1, "published": 0, "dropped": 0}}
+    assert wait_until(lambda: subs[1].stats.get(key).rejected == 1)
+    assert subs[1].stats.get(key).received == n + 2 and f"{ns}/cmd/*" not in subs[1].stats.snapshot()
+    assert pub.stats.get(key).published == n + 1
+    for s in subs:
+        s.close()
+    pub.close()
