@@ -195,6 +195,9 @@ class _Track:
 
 _FRACTION = operator.itemgetter(2)  # hitFraction in a rayTestBatch result
 PLANE_Z = 0.1  # m: the lidar plane, and the centre of robots and round obstacles
+# m: a robot's list of nearby static shapes holds while it stays within this of where the list was
+# made (the shapes within contact reach + this of that point: every one it can touch from there)
+NEAR_SLACK = 0.25
 
 
 def _quat(yaw: float) -> tuple[float, float, float, float]:
@@ -219,12 +222,18 @@ def lidar_noise(ranges: np.ndarray, rng: np.random.Generator, lc: LidarConfig, r
     Both noise draws happen on every scan, so the noise stream does not depend on what was hit (nor
     on the caster)."""
     n = ranges.shape[0]
-    noise = rng.normal(0.0, lc.noise_std, n) if lc.noise_std > 0 else 0.0
-    drop = rng.random(n) < lc.dropout if lc.dropout > 0 else None
-    out = np.maximum(ranges + noise, range_min)
+    if lc.noise_std > 0:
+        # normal(0, std) is 0 + std * standard_normal, draw for draw: the same bits (up to the sign
+        # of a zero, which ranges + noise drops), without normal()'s argument checks
+        out = rng.standard_normal(n)
+        out *= lc.noise_std
+        out += ranges
+    else:
+        out = ranges + 0.0
+    np.maximum(out, range_min, out=out)
     gone = out > lc.range_max  # inf (no return) included
-    if drop is not None:
-        gone |= drop
+    if lc.dropout > 0:
+        gone |= rng.random(n) < lc.dropout
     out[gone] = np.inf
     return out.astype(np.float32)
 
@@ -319,6 +328,9 @@ class SimCore:
             self.static_bodies.append(self.p.createMultiBody(0.0, self._shape_id(s), -1, [s.cx, s.cy, _z(s)], orn,
                                                              physicsClientId=self.cid))
         self._static_aabb = [shape_aabb(s) for s in self.world.statics]
+        # per robot: (x, y, [(aabb, body), ...]) the static shapes near (x, y), in world order
+        self._near: dict[str, tuple[float, float, list[tuple[tuple[float, float, float, float], int]]]] = {}
+        self._checked_starts: dict[tuple[float, ...], tuple[float, float, float]] = {}
 
     def _shape_id(self, s: Shape) -> int:
         p, H = self.p, OBSTACLE_HEIGHT
@@ -374,7 +386,11 @@ class SimCore:
             st = self.robots[name]
             pose = self.world.start_for(i)
             if name == target and start is not None:
-                pose = self._check_start(start)
+                # the same start each episode (a fixed one): checked once per world
+                key = tuple(float(v) for v in start)
+                pose = self._checked_starts.get(key) or self._check_start(start)
+                if len(self._checked_starts) < 256:
+                    self._checked_starts[key] = pose
             st.x, st.y, st.theta = pose
             st.v = st.w = st.cmd_v = st.cmd_w = 0.0
             st.braking = False
@@ -497,13 +513,34 @@ class SimCore:
             self.command(name, v, w)
         self.advance(dt)
 
+    def _near_statics(self, st: RobotState, reach: float) -> list[tuple[tuple[float, float, float, float], int]]:
+        """The static shapes (bounding box, body) the robot may touch, in world order: those whose
+        box lies within reach + NEAR_SLACK of where the list was made, kept while the robot stays
+        within NEAR_SLACK of there (a box within reach of the robot is within reach + NEAR_SLACK of
+        that point), so most steps test a handful of boxes instead of every static shape."""
+        near = self._near.get(st.name)
+        x, y = st.x, st.y
+        if near is not None and (x - near[0]) ** 2 + (y - near[1]) ** 2 <= NEAR_SLACK * NEAR_SLACK:
+            return near[2]
+        lim = reach + NEAR_SLACK + 0.01  # 1 cm more: rounding never drops a box at the edge
+        lim2 = lim * lim
+        shapes = []
+        for box, body in zip(self._static_aabb, self.static_bodies):
+            x0, y0, x1, y1 = box
+            gx = x0 - x if x < x0 else (x - x1 if x > x1 else 0.0)
+            gy = y0 - y if y < y0 else (y - y1 if y > y1 else 0.0)
+            if gx * gx + gy * gy <= lim2:
+                shapes.append((box, body))
+        self._near[st.name] = (x, y, shapes)
+        return shapes
+
     def _contact(self, st: RobotState) -> str:
         p, cid = self.p, self.cid
         reach = self.robot_cfg.radius + 0.05
         x, y, r2 = st.x, st.y, reach * reach
-        # distance from the centre to each shape's bounding box first (plain Python beats numpy on
-        # a few dozen boxes), then exact closest-points tests on the near ones only
-        for (x0, y0, x1, y1), body in zip(self._static_aabb, self.static_bodies):
+        # distance from the centre to each near shape's bounding box first (plain Python beats
+        # numpy on a few boxes), then exact closest-points tests on the ones within reach only
+        for (x0, y0, x1, y1), body in self._near_statics(st, reach):
             gx = x0 - x if x < x0 else (x - x1 if x > x1 else 0.0)
             gy = y0 - y if y < y0 else (y - y1 if y > y1 else 0.0)
             if gx * gx + gy * gy <= r2 and p.getClosestPoints(self._sync(st.body), body, 0.0, physicsClientId=cid):

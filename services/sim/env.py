@@ -13,6 +13,7 @@ further keeps targets with a clear straight line from the start (to judge a cont
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -21,8 +22,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from common.geometry import to_vehicle_frame
 from common.grid import CostMap, GridMap
-from common.observation import ObservationBuilder, ObservationConfig
+from common.observation import ObservationConfig, bin_scan
 from services.sim.core import LidarConfig, OdomNoiseConfig, RobotConfig, RobotState, SimCore
 from services.sim.world import World
 
@@ -107,8 +109,10 @@ class AgvNavEnv(gym.Env):
         self.render_mode = render_mode
         self._fixed_start = None if start is None else tuple(float(v) for v in start)
         self._fixed_goal = None if goal is None else (float(goal[0]), float(goal[1]))
-        self.obs_builder = ObservationBuilder(observation)
         self.obs_cfg = observation
+        # the stacked bins of the last n_stack scans, oldest first: ObservationBuilder's state,
+        # kept here so a step bins its scan in fewer numpy calls (_bin; the same bits)
+        self._bins: deque[np.ndarray] = deque(maxlen=observation.n_stack)
         self.action_space = gym.spaces.Box(np.array([robot.v_min, -robot.w_max], np.float32),
                                            np.array([robot.v_max, robot.w_max], np.float32), dtype=np.float32)
         self._world_derived()
@@ -131,8 +135,12 @@ class AgvNavEnv(gym.Env):
         low = np.concatenate([np.zeros(nl), [robot.v_min, -robot.w_max, -span, -span]]).astype(np.float32)
         high = np.concatenate([np.ones(nl), [robot.v_max, robot.w_max, span, span]]).astype(np.float32)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._obs_low, self._obs_high = self.observation_space.low, self.observation_space.high
         self._free = self._inflated_free()
         self._reach_cache: dict[tuple[int, int], np.ndarray] = {}
+        # per start point and distance band: the candidate targets (a fixed start draws from the
+        # same ones every episode; only the draws differ)
+        self._cand_cache: dict[tuple[float, float, float, float], np.ndarray] = {}
 
     def set_world(self, world: str | Path | World) -> None:
         """Swap the world on the same pybullet client (SimCore.set_world); the next reset() uses it.
@@ -208,8 +216,14 @@ class AgvNavEnv(gym.Env):
         ok = self._free[rows, cols] | ((s * length[:, None]) < 0.3)
         return ok.all(axis=1)
 
-    def sample_goal(self, start_xy: Sequence[float], rng: np.random.Generator) -> tuple[float, float]:
-        g, cfg = self.core.grid, self.sampler
+    def _candidates(self, start_xy: Sequence[float]) -> np.ndarray:
+        """[n, 2] cell centres a target may be drawn from: reachable, within the distance band."""
+        cfg = self.sampler
+        key = (float(start_xy[0]), float(start_xy[1]), float(cfg.min_goal_distance), float(cfg.max_goal_distance))
+        cand = self._cand_cache.get(key)
+        if cand is not None:
+            return cand
+        g = self.core.grid
         rows, cols = np.nonzero(self.reachable(start_xy))
         if len(rows) == 0:
             raise RuntimeError(f"{self.world.name}: no free cell reachable from {list(start_xy)}")
@@ -219,6 +233,14 @@ class AgvNavEnv(gym.Env):
         if not keep.any():
             keep = d == d.max()  # a tiny component: the farthest cell it has
         cand = np.stack([x[keep], y[keep]], axis=1)
+        if len(self._cand_cache) >= 64:  # random starts: each is new, keep the cache small
+            self._cand_cache.clear()
+        self._cand_cache[key] = cand
+        return cand
+
+    def sample_goal(self, start_xy: Sequence[float], rng: np.random.Generator) -> tuple[float, float]:
+        g, cfg = self.core.grid, self.sampler
+        cand = self._candidates(start_xy)
         if cfg.line_of_sight_goals:
             # test a random subset first: full line-of-sight over every cell is needless work
             idx = rng.permutation(len(cand))[:512]
@@ -258,7 +280,9 @@ class AgvNavEnv(gym.Env):
                         range_bias=options.get("range_bias"))
         self.last_scan = self.core.scan()
         self.min_range = float(self.last_scan.min())
-        self.obs_builder.reset(self.last_scan)
+        b = self._bin(self.last_scan)  # the first scan fills the whole stack
+        self._bins.clear()
+        self._bins.extend([b] * self.obs_cfg.n_stack)
         self.distance = self.core.distance_to_goal()
         self.collision_count = 0
         self.steps = 0
@@ -279,6 +303,8 @@ class AgvNavEnv(gym.Env):
         """The first half of a step: the robot drives for one control period."""
         if self.outcome is not None:
             raise RuntimeError("step() after the episode ended: call reset()")
+        if type(action) is np.ndarray and action.shape == (2,):
+            return self.core.step(float(action[0]), float(action[1]))  # float() of a float32 is exact
         a = np.asarray(action, np.float64).reshape(-1)
         return self.core.step(float(a[0]), float(a[1]))
 
@@ -286,7 +312,7 @@ class AgvNavEnv(gym.Env):
         """The second half: the scan taken after the drive, the reward, the observation."""
         self.last_scan = scan
         self.min_range = float(scan.min())
-        self.obs_builder.push_scan(scan)
+        self._bins.append(self._bin(scan))
         prev, self.distance = self.distance, math.hypot(self.goal[0] - st.x, self.goal[1] - st.y)
         self.steps += 1
         reward, terminated, outcome = self._reward(prev, st.collided)
@@ -315,22 +341,41 @@ class AgvNavEnv(gym.Env):
         depth = (rc.proximity_range - self.min_range) / max(rc.proximity_range - rc.d_collision, 1e-6)
         return rc.proximity_penalty * min(depth, 1.0)
 
+    def _bin(self, scan: np.ndarray) -> np.ndarray:
+        """common.observation.bin_scan's bits in fewer numpy calls, for a scan of the sensor model
+        (float32; returns >= range_min or inf): fmin(r, d_max) is bin_scan's
+        where(isfinite(r) & (r <= d_max), r, d_max) for every value but -inf, which lidar_noise
+        never returns (NaN too becomes d_max); then the same float32 sum and divisions."""
+        cfg = self.obs_cfg
+        if scan.dtype != np.float32 or scan.shape != (cfg.n_bins * cfg.beams_per_bin,):
+            return bin_scan(scan, cfg)
+        b = np.fmin(scan, cfg.d_max).reshape(cfg.n_bins, cfg.beams_per_bin).sum(axis=1)
+        b /= cfg.beams_per_bin
+        b /= cfg.d_max
+        return b
+
     def _obs(self) -> np.ndarray:
+        """ObservationBuilder.build on the stacked bins, then clipped to the observation space."""
         st = self.core.robots["r0"]
         # the policy sees what the odometry reports (the true state unless odometry noise is on),
         # as it does at run time from the odom topic
-        x, y, th = self.core.odom_pose("r0")
-        v, w = st.odom_vw if st.odom is not None else (st.v, st.w)
-        obs = self.obs_builder.build(x, y, th, v, w, self.goal)
+        if st.odom is not None:
+            (x, y, th), (v, w) = st.odom, st.odom_vw
+        else:
+            x, y, th, v, w = st.x, st.y, st.theta, st.v, st.w
+        xt, yt = to_vehicle_frame(x, y, th, self.goal[0], self.goal[1])
+        s = self.obs_cfg.target_scale
+        obs = np.concatenate([*self._bins, np.array([v, w, xt / s, yt / s], dtype=np.float32)])
         # np.clip's semantics (NaN stays NaN) in two ufunc calls, without its Python-level wrapper
-        return np.minimum(np.maximum(obs, self.observation_space.low, out=obs), self.observation_space.high, out=obs)
+        return np.minimum(np.maximum(obs, self._obs_low, out=obs), self._obs_high, out=obs)
 
     def _info(self) -> dict[str, Any]:
         st = self.core.robots["r0"]
+        pose = st.x, st.y, st.theta
         info: dict[str, Any] = {
             "distance": self.distance, "collision_count": self.collision_count, "min_range": self.min_range,
-            "contact": st.collided, "pose": st.pose, "velocity": (st.v, st.w), "goal": self.goal,
-            "true_pose": st.pose, "odom_pose": self.core.odom_pose("r0"),
+            "contact": st.collided, "pose": pose, "velocity": (st.v, st.w), "goal": self.goal,
+            "true_pose": pose, "odom_pose": st.odom if st.odom is not None else pose,
             "t": self.core.t, "steps": self.steps,
         }
         if self.outcome is not None:

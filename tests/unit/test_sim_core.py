@@ -163,3 +163,28 @@ def test_occupancy_grid_message():
         assert (m.width, m.height, m.resolution) == (160, 80, 0.05)
         assert (m.origin_x, m.origin_y) == (-1.0, -2.0)
         assert m.data.dtype == np.int8 and set(np.unique(m.data)) == {0, 100}
+
+
+def test_near_statics_hold_every_shape_within_contact_reach():
+    """The per-robot list of nearby static shapes, reused while the robot stays within NEAR_SLACK
+    of where it was made, holds every shape whose box is within contact reach."""
+    from services.sim.core import NEAR_SLACK
+
+    core = SimCore("warehouse")
+    st = core.robots["r0"]
+    reach = core.robot_cfg.radius + 0.05
+    rng = np.random.default_rng(0)
+    xmin, ymin, xmax, ymax = core.world.bounds
+    x, y = st.x, st.y
+    for _ in range(400):
+        # a random walk: mostly small moves (the list is reused), now and then a jump
+        step = NEAR_SLACK * 0.4 if rng.random() < 0.9 else 3.0
+        x = float(np.clip(x + rng.uniform(-step, step), xmin, xmax))
+        y = float(np.clip(y + rng.uniform(-step, step), ymin, ymax))
+        st.x, st.y = x, y
+        near = {body for _, body in core._near_statics(st, reach)}
+        for (x0, y0, x1, y1), body in zip(core._static_aabb, core.static_bodies):
+            gx, gy = max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1)
+            if math.hypot(gx, gy) <= reach:
+                assert body in near
+    core.close()

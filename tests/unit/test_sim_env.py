@@ -190,3 +190,29 @@ def test_set_goal_mid_episode():
     obs, r, *_ = e.step([0.0, 0.0])
     assert obs[-2:] == pytest.approx(to_vehicle_frame(*e.pose, 0.0, 2.0), abs=1e-5)
     e.close()
+
+
+def test_step_bins_and_observation_are_the_observation_builders():
+    """The env's own binning and stacking (fewer numpy calls) give ObservationBuilder's bits."""
+    from common.observation import ObservationBuilder, bin_scan
+
+    e = AgvNavEnv("arena_dynamic", max_steps=60, lidar=LidarConfig(dropout=0.1))
+    cfg = e.obs_cfg
+    odd = np.full(cfg.n_beams, 3.3, np.float32)
+    odd[:5] = [np.inf, np.nan, cfg.d_max, np.nextafter(np.float32(cfg.d_max), np.float32(20)), 0.2]
+    for scan in (odd, np.full(cfg.n_beams, np.inf, np.float32)):
+        assert e._bin(scan).tobytes() == bin_scan(scan, cfg).tobytes()
+    rng = np.random.default_rng(1)
+    for episode in range(2):
+        obs, _ = e.reset(seed=episode)
+        ref = ObservationBuilder(cfg)
+        ref.reset(e.last_scan)
+        done = False
+        while not done:
+            x, y, th = e.odom_pose
+            want = np.clip(ref.build(x, y, th, *e.velocity, e.goal), e.observation_space.low, e.observation_space.high)
+            assert obs.tobytes() == want.tobytes()
+            obs, _, term, trunc, _ = e.step(rng.uniform(e.action_space.low, e.action_space.high))
+            ref.push_scan(e.last_scan)
+            done = term or trunc
+    e.close()
