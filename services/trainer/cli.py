@@ -112,6 +112,7 @@ def register(app: typer.Typer) -> None:
         if starts not in ("origin", "random"):
             fail(f"--starts must be origin or random, got {starts!r}")
         _check_world(world)
+        _check_envs_worlds(envs, world)
         gen = _gen_options(world, seed, world_every, sensors, lidar_noise_range, lidar_dropout_range,
                            lidar_bias_range, odom_noise, curriculum, curriculum_steps, eval_worlds, goal_max_distance)
         try:
@@ -372,6 +373,16 @@ def _vector_options(envs: int, utd: float | None, per_step: float | None) -> dic
         fail(f"--utd {utd:g} with --envs {envs} is {utd * envs:g} updates per vector step, "
              f"not --updates-per-step {per_step:g}: give one of them")
     return {"envs": envs, **({"updates_per_step": per_step} if per_step is not None else {})}
+
+
+def _check_envs_worlds(envs: int, world: str) -> None:
+    """Fixed worlds with --envs N: robot i trains in world i mod k, so every world needs a robot."""
+    from services.trainer.envs import split_worlds
+    from services.trainer.worlds import uses_schedule
+
+    k = len(split_worlds(world))
+    if envs > 1 and not uses_schedule(world) and envs < k:
+        fail(f"--envs {envs} is fewer than the {k} worlds of --world (robot i trains in world i mod {k})")
 
 
 def _check_world(world: str, training: bool = True) -> None:

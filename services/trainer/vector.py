@@ -3,7 +3,7 @@
 :class:`VectorTrain` is what :class:`actor.VectorActor` steps: ``reset_one(i, seed, options)`` resets
 robot i alone (the vector env's ``reset_mask``) with that episode's own seed and options, so each robot
 runs the episodes a single AgvNavEnv would (the same start option, its own reset-seed stream), and
-``step`` returns each robot's info as its own dict.
+``step`` returns the info of each robot whose episode ended as its own dict (the others' empty).
 
 Why explicit resets instead of the vector env's next-step autoreset: an autoreset calls
 ``AgvNavEnv.reset()`` with no seed and no options, so it cannot start at the origin (``--starts
@@ -73,9 +73,11 @@ class VectorTrain:
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         obs, rew, term, trunc, infos = self.venv.step(actions)
         self.steps += self.num_envs
-        per = [unbatch_info(infos, i) for i in range(self.num_envs)]
-        if self.worlds is not None:
-            for i in np.flatnonzero(term | trunc):
+        # the actor reads a robot's info only where its episode ended (the outcome, the world's tags)
+        per: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for i in np.flatnonzero(term | trunc):
+            per[i] = unbatch_info(infos, i)
+            if self.worlds is not None:
                 per[i] = self.worlds[i]._tag(per[i])
         return obs, rew, term, trunc, per
 

@@ -490,6 +490,8 @@ def test_ship_writes_a_command_that_reproduces_the_run(monkeypatch):
         (LocalTrainConfig.for_algo("oddpg", world="gen:mixed,open8x8", world_every=5, curriculum="open-to-narrow",
                                    curriculum_steps=80_000, lidar_bias_range=(-0.01, 0.03), odom_noise=(0.02, 0.5),
                                    sensors="fixed", eval_worlds=3, goal_max_distance=5.0), {}),
+        (LocalTrainConfig.for_algo("oddpg", envs=4), {}),  # --envs: 1 update per vector step (--utd's)
+        (LocalTrainConfig.for_algo("ddpg", envs=16, updates_per_step=4.0), {}),
     ]
     for cfg, given in cases:
         opts = algo_options(cfg, **given)
