@@ -25,7 +25,7 @@ driving at 0.3 m/s along a straight path, so the follower stays "driving" and th
       cmd_put                         the Twist: encode + put
       status_put                      NavStatus, when due
 
-    python bench/controller_path.py [--n 2000] [--algo oddpg] [--scan ring|random]
+    python bench/controller_path.py [--n 2000] [--algo oddpg] [--scan ring|random] [--clock wall|cpu]
 """
 
 from __future__ import annotations
@@ -49,7 +49,8 @@ from bench.transport import _free_endpoint  # noqa: E402
 class StageTimer:
     """Wraps methods of live objects; accumulates each label's ns until :meth:`lap` closes a scan."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], int] = time.perf_counter_ns) -> None:
+        self.clock = clock
         self._now: dict[str, int] = defaultdict(int)
         self.laps: list[dict[str, int]] = []
 
@@ -57,23 +58,23 @@ class StageTimer:
         if obj is None or not hasattr(obj, attr):
             return  # this controller has no such stage
         fn = getattr(obj, attr)
-        acc = self._now
+        acc, clock = self._now, self.clock
 
         def timed(*a: Any, **k: Any) -> Any:
-            t0 = time.perf_counter_ns()
+            t0 = clock()
             try:
                 return fn(*a, **k)
             finally:
-                acc[label] += time.perf_counter_ns() - t0
+                acc[label] += clock() - t0
 
         setattr(obj, attr, timed)
 
     def time(self, label: str, fn: Callable[[], Any]) -> Any:
-        t0 = time.perf_counter_ns()
+        t0 = self.clock()
         try:
             return fn()
         finally:
-            self._now[label] += time.perf_counter_ns() - t0
+            self._now[label] += self.clock() - t0
 
     def lap(self, keep: bool) -> None:
         if keep:
@@ -113,7 +114,7 @@ def instrument(node: Any, t: StageTimer) -> None:
     t.wrap("status", f, "_status")
 
 
-def run(n: int, algo: str, scan_kind: str, warmup: int = 200) -> dict:
+def run(n: int, algo: str, scan_kind: str, clock: str = "wall", warmup: int = 200) -> dict:
     from common import codec
     from common import messages as m
     from common.bounds import check_scan
@@ -133,7 +134,7 @@ def run(n: int, algo: str, scan_kind: str, warmup: int = 200) -> dict:
             bank[:, ::50] = np.inf
         else:
             bank = np.full((1, 360), 4.0, np.float32)
-        t = StageTimer()
+        t = StageTimer(time.thread_time_ns if clock == "cpu" else time.perf_counter_ns)
         instrument(node, t)
         for i in range(n + warmup):
             stamp = 0.1 * (i + 1)
@@ -141,13 +142,13 @@ def run(n: int, algo: str, scan_kind: str, warmup: int = 200) -> dict:
                                math.pi / 360, 0.2, 10.0, bank[i % len(bank)])
             payload = codec.encode(scan)  # the sim's side: not timed
             node._on_odom(m.Odometry(stamp, 0.03 * i, 0.0, 0.0, 0.3, 0.0), keys.odom)
-            t0 = time.perf_counter_ns()
+            t0 = t.clock()
             msg = t.time("decode", lambda p=payload: codec.decode(p, m.LaserScan))
             t.time("check_scan", lambda s=msg: check_scan(s))
             node._on_scan(msg, keys.laser_scan)
-            t._now["total"] += time.perf_counter_ns() - t0
+            t._now["total"] += t.clock() - t0
             t.lap(i >= warmup)
-        return {"algo": algo, "scan": scan_kind, "n": n, "p50_us": t.p50_us(LABELS),
+        return {"algo": algo, "scan": scan_kind, "clock": clock, "n": n, "p50_us": t.p50_us(LABELS),
                 "mean_total_us": round(float(np.mean([lap["total"] for lap in t.laps])) / 1e3, 1),
                 "decisions": node.decisions}
     finally:
@@ -159,8 +160,10 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--algo", default="oddpg")
     ap.add_argument("--scan", choices=["ring", "random"], default="ring")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="cpu: this thread's CPU time (steadier on a loaded machine; each reading costs ~1 us)")
     a = ap.parse_args()
-    emit(run(a.n, a.algo, a.scan))
+    emit(run(a.n, a.algo, a.scan, a.clock))
 
 
 if __name__ == "__main__":

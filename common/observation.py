@@ -45,9 +45,11 @@ def bin_scan(ranges: np.ndarray, cfg: ObservationConfig = ObservationConfig()) -
         raise ValueError(f"expected {cfg.n_beams} beams, got shape {r.shape}")
     r = np.where(np.isfinite(r) & (r <= cfg.d_max), r, cfg.d_max)
     # sum / n is np.mean's own arithmetic (a float32 sum, one division): the same bits, without
-    # mean's Python-level wrapper (a tenth of an env step's non-lidar time)
-    bins = r.reshape(cfg.n_bins, cfg.beams_per_bin).sum(axis=1) / cfg.beams_per_bin
-    return (bins / cfg.d_max).astype(np.float32)
+    # mean's Python-level wrapper (a tenth of an env step's non-lidar time); np.add.reduce is what
+    # .sum() calls, without its wrapper either, and the division of float32s is float32 already
+    bins = np.add.reduce(r.reshape(cfg.n_bins, cfg.beams_per_bin), axis=1) / cfg.beams_per_bin
+    bins /= cfg.d_max
+    return bins
 
 
 class ObservationBuilder:

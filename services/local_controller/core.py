@@ -117,7 +117,8 @@ class CommandTally:
 
 
 def clip_command(v: float, w: float) -> tuple[float, float]:
-    return float(np.clip(v, *V_LIMITS)), float(np.clip(w, *W_LIMITS))
+    # min/max rather than np.clip: the same floats (NaN stays NaN), without numpy's ~5 us per scalar call
+    return float(min(max(v, V_LIMITS[0]), V_LIMITS[1])), float(min(max(w, W_LIMITS[0]), W_LIMITS[1]))
 
 
 def default_weights(name: str) -> Path:

@@ -82,6 +82,41 @@ class FollowerConfig:
 
 
 @dataclass(frozen=True)
+class _Beams:
+    """A scan layout's per-beam geometry, kept while the layout stays (every scan of a run has the
+    same angles): recomputing angles, cosines and sines was a third of the safety cap's time."""
+
+    key: tuple[float, float, int]   # (angle_min, angle_increment, beams)
+    cos: np.ndarray
+    sin: np.ndarray
+    front: slice | np.ndarray       # the beams within +-60 degrees of the heading
+    # no cos or sin is exactly 0, so r * cos and r * sin of an inf or NaN range warn of nothing
+    # and stay inf or NaN: the braking cap can then skip masking the non-finite ranges out
+    nonzero: bool
+
+    @classmethod
+    def of(cls, key: tuple[float, float, int]) -> _Beams:
+        angle_min, inc, n = key
+        ang = angle_min + inc * np.arange(n)
+        cos, sin = np.cos(ang), np.sin(ang)
+        idx = np.flatnonzero(np.abs(ang) <= math.pi / 3)
+        contiguous = idx.size > 0 and idx[-1] - idx[0] + 1 == idx.size
+        front = slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else np.abs(ang) <= math.pi / 3
+        return cls(key, cos, sin, front, bool(np.all(cos != 0.0) and np.all(sin != 0.0)))
+
+
+def _finite_min(r: np.ndarray) -> float:
+    """The smallest finite value of r, inf when there is none (one reduction in the usual case)."""
+    if r.size == 0:
+        return math.inf
+    m = float(np.minimum.reduce(r))
+    if math.isfinite(m):  # no NaN and no -inf among them; a +inf cannot be the minimum then
+        return m
+    finite = r[np.isfinite(r)]
+    return float(np.minimum.reduce(finite)) if finite.size else math.inf
+
+
+@dataclass(frozen=True)
 class StepResult:
     twist: Twist
     status: NavStatus | None = None
@@ -104,6 +139,7 @@ class WaypointFollower:
         self._last_status = -math.inf
         self._changed = True
         self._last_scan_stamp = -math.inf
+        self._beam_cache: _Beams | None = None
         # the follower's safety rules bound what recovery may ask for, so it plans with the same ones
         self.recovery = (Recovery(replace(cfg.recovery, robot_radius=cfg.robot_radius, front_stop=cfg.safety_min))
                          if cfg.recovery is not None else None)
@@ -198,8 +234,7 @@ class WaypointFollower:
         if self.index == len(self.points) - 1 and math.hypot(goal[0] - odom.x, goal[1] - odom.y) <= c.d_goal:
             self._set_state("reached", self._recovery_note())
             return StepResult(zero, self._status(scan.stamp, odom))
-        finite = ranges[np.isfinite(ranges)]
-        min_r = float(finite.min()) if finite.size else math.inf
+        min_r = _finite_min(ranges)
         # consecutive scans at collision risk (eq. (3)'s count): passing a wall is not being stuck
         self.risk_count = self.risk_count + 1 if min_r <= c.d_collision else 0
         cr = self._crawl
@@ -257,9 +292,9 @@ class WaypointFollower:
 
     # ---- recovery ---------------------------------------------------------------------------
     def _recovery_input(self, scan: LaserScan, odom: Odometry, ranges: np.ndarray, movers) -> RecoveryInput:
-        ang = scan.angle_min + scan.angle_increment * np.arange(ranges.shape[0])
+        b = self._beams(scan, ranges)
         ok = np.isfinite(ranges) & (ranges < scan.range_max)
-        pts = np.stack([ranges[ok] * np.cos(ang[ok]), ranges[ok] * np.sin(ang[ok])], axis=1).astype(np.float64)
+        pts = np.stack([ranges[ok] * b.cos[ok], ranges[ok] * b.sin[ok]], axis=1).astype(np.float64)
         p = self.points[self.index]
         bearing = wrap_angle(math.atan2(p[1] - odom.y, p[0] - odom.x) - odom.theta)
         return RecoveryInput(stamp=scan.stamp, pose=(odom.x, odom.y, odom.theta), points=pts, bearing=bearing,
@@ -291,12 +326,17 @@ class WaypointFollower:
         self._set_state("driving", self._driving_detail())
         return None
 
+    def _beams(self, scan: LaserScan, ranges: np.ndarray) -> _Beams:
+        key = (scan.angle_min, scan.angle_increment, ranges.shape[0])
+        b = self._beam_cache
+        if b is None or b.key != key:
+            b = self._beam_cache = _Beams.of(key)
+        return b
+
     def _front_min(self, scan: LaserScan, ranges: np.ndarray) -> float:
         """Nearest return within +-60 degrees of the heading: something beside the robot (a mover
         passing, a wall along the aisle) must not freeze it where it stands."""
-        ang = scan.angle_min + scan.angle_increment * np.arange(ranges.shape[0])
-        front = ranges[(np.abs(ang) <= math.pi / 3) & np.isfinite(ranges)]
-        return float(front.min()) if front.size else math.inf
+        return _finite_min(ranges[self._beams(scan, ranges).front])
 
     def _spin_recovery(self, odom: Odometry, w: float) -> float:
         """Forward motion is blocked but the controller wants to go: if the waypoint is off to a
@@ -310,16 +350,21 @@ class WaypointFollower:
     def _braking_speed(self, scan: LaserScan, ranges: np.ndarray) -> float:
         """The largest v from which the robot still stops before the nearest return in its path."""
         c = self.cfg
-        ang = scan.angle_min + scan.angle_increment * np.arange(ranges.shape[0])
-        ok = np.isfinite(ranges)
-        x, y = ranges[ok] * np.cos(ang[ok]), ranges[ok] * np.sin(ang[ok])
+        b = self._beams(scan, ranges)
+        if b.nonzero:  # an inf or NaN range gives an inf or NaN x or y: never "ahead" below
+            x, y = ranges * b.cos, ranges * b.sin
+        else:
+            ok = np.isfinite(ranges)
+            x, y = ranges[ok] * b.cos[ok], ranges[ok] * b.sin[ok]
         reach = c.robot_radius + 0.02
-        ahead = (x > 0) & (np.abs(y) < reach)  # returns the disc would sweep driving straight on
-        if not ahead.any():
+        # returns the disc would sweep driving straight on
+        ahead = np.flatnonzero((x > 0) & (np.abs(y) < reach))
+        if ahead.size == 0:
             return math.inf
         # travel until the disc's front touches a return at lateral offset y: x - sqrt(reach^2 - y^2)
-        travel = x[ahead] - np.sqrt(reach * reach - y[ahead] ** 2)
-        gap = float(travel.min()) - c.brake_margin
+        ya = y[ahead]
+        travel = x[ahead] - np.sqrt(reach * reach - ya * ya)
+        gap = float(np.minimum.reduce(travel)) - c.brake_margin
         return math.sqrt(2.0 * c.decel * max(gap, 0.0))
 
     def _resume_index(self, odom: Odometry) -> int:

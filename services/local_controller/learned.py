@@ -10,8 +10,8 @@ import torch
 from common.rl.ddpg import DDPG
 from common.rl.dqn import DQN, grid_actions
 from common.rl.io import load_weights
-from common.rl.networks import pin_one_thread
 from services.local_controller.core import ControlInput, clip_command
+from services.local_controller.npmlp import NumpyDDPG, NumpyDQN
 
 # the discrete baseline's actions: 3 speeds x 5 turn rates (DESIGN.md robot limits)
 DQN_GRID = grid_actions([0.0, 0.25, 0.5], [-1.0, -0.5, 0.0, 0.5, 1.0])
@@ -24,6 +24,7 @@ class DDPGController:
 
     def __init__(self, agent: DDPG, name: str = "ddpg") -> None:
         self.agent, self.name = agent, name
+        self.policy = NumpyDDPG(agent)  # the forward pass in numpy (npmlp.py); torch trains
         torch.set_num_threads(1)
 
     @classmethod
@@ -34,8 +35,7 @@ class DDPGController:
         pass
 
     def act(self, inp: ControlInput) -> tuple[float, float]:
-        pin_one_thread()
-        a = self.agent.act(inp.obs)
+        a = self.policy.act(inp.obs)
         return clip_command(float(a[0]), float(a[1]))
 
 
@@ -47,6 +47,7 @@ class DQNController:
         if agent.n_actions != len(grid):
             raise ValueError(f"DQN has {agent.n_actions} actions but the grid has {len(grid)}")
         self.agent, self.grid = agent, np.asarray(grid, np.float32)
+        self.policy = NumpyDQN(agent)
         torch.set_num_threads(1)
 
     @classmethod
@@ -59,6 +60,5 @@ class DQNController:
         pass
 
     def act(self, inp: ControlInput) -> tuple[float, float]:
-        pin_one_thread()
-        v, w = self.grid[self.agent.act(inp.obs)]
+        v, w = self.grid[self.policy.act(inp.obs)]
         return clip_command(float(v), float(w))

@@ -181,6 +181,8 @@ class MoverTracker:
     # ---- steps --------------------------------------------------------------------------------
     def _points(self, x, y, theta, r: np.ndarray, angle_min, angle_increment) -> tuple[np.ndarray, np.ndarray]:
         beam = np.nonzero(np.isfinite(r) & (r < self.cfg.sense_range))[0]
+        if beam.size == 0:  # nothing within reach (open space): no trigonometry to do
+            return np.zeros((0, 2)), beam
         ang = theta + angle_min + angle_increment * beam
         pts = np.stack([x + r[beam] * np.cos(ang), y + r[beam] * np.sin(ang)], axis=1)
         return pts, beam

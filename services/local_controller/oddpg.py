@@ -48,6 +48,7 @@ from common.rl.io import load_weights, save_weights, weights_to_bytes
 from common.rl.networks import pin_one_thread
 from common.rl.replay import Batch
 from services.local_controller.core import ControlInput, clip_command
+from services.local_controller.npmlp import NumpyDDPG
 from services.local_controller.pid import PIDConfig, PIDTracker, pid_from_obs
 
 
@@ -115,6 +116,9 @@ class ODDPGController:
 
     def __init__(self, agent: DDPG, cfg: ODDPGConfig = ODDPGConfig(), seed: int = 0) -> None:
         self.agent, self.cfg = agent, cfg
+        # run-time decisions (explore=False) in numpy on the agent's own parameters; training's
+        # exploring steps keep torch (services/local_controller/npmlp.py)
+        self.policy = NumpyDDPG(agent)
         self.pid = PIDTracker(cfg.pid)
         self.rng = np.random.default_rng(seed)
         self.last_used_pid = False
@@ -137,21 +141,25 @@ class ODDPGController:
         self.pid.reset()
         self.agent.reset_noise()
 
-    def choose(self, obs: np.ndarray, a_pi: np.ndarray, a_pid: np.ndarray) -> tuple[np.ndarray, bool]:
-        """The Q-filter: (executed action, whether it is the PID's)."""
+    def choose(self, obs: np.ndarray, a_pi: np.ndarray, a_pid: np.ndarray,
+               fast: bool = False) -> tuple[np.ndarray, bool]:
+        """The Q-filter: (executed action, whether it is the PID's); ``fast``: the numpy critic."""
         if not self.cfg.q_filter:
             return a_pi, False
-        q = self.agent.q(np.stack([obs, obs]), np.stack([a_pi, a_pid]))
+        if fast:
+            q = self.policy.q_pair(obs, a_pi, a_pid)
+        else:
+            q = self.agent.q(np.stack([obs, obs]), np.stack([a_pi, a_pid]))
         return (a_pi, False) if q[0] > q[1] + self.cfg.q_margin else (a_pid, True)
 
     def act_obs(self, obs: np.ndarray, target: tuple[float, float], dt: float,
                 explore: bool = False, step: int = 0) -> np.ndarray:
         """One decision from the state; ``explore`` adds noise and the decaying PID floor."""
-        pin_one_thread()
         a_pid = np.asarray(self.pid.track(target[0], target[1], dt), np.float32)
         if not explore:
-            a, self.last_used_pid = self.choose(obs, self.agent.act(obs), a_pid)
+            a, self.last_used_pid = self.choose(obs, self.policy.act(obs), a_pid, fast=True)
             return a
+        pin_one_thread()
         # one noise sample per step, on whichever action is executed (one OU process per episode)
         a_pid_n = self.agent.noisy(a_pid) if self.cfg.guide_noise else None
         if self.rng.random() < self.cfg.floor(step):

@@ -48,15 +48,20 @@ class PIDTracker:
         unsat = c.kp_w * heading_err + c.ki_w * self.integral + c.kd_w * deriv
         saturated = abs(unsat) >= c.w_max and math.copysign(1.0, unsat) == math.copysign(1.0, heading_err)
         if not saturated and dt > 0:  # conditional integration (anti-windup)
-            self.integral = float(np.clip(self.integral + heading_err * dt, -c.i_max, c.i_max))
+            self.integral = _clip(self.integral + heading_err * dt, -c.i_max, c.i_max)
         w = c.kp_w * heading_err + c.ki_w * self.integral + c.kd_w * deriv
-        w = float(np.clip(w, -c.w_max, c.w_max))
-        v = float(np.clip(c.kp_v * distance, 0.0, c.v_max)) * _align(heading_err, c.turn_in_place)
+        w = _clip(w, -c.w_max, c.w_max)
+        v = _clip(c.kp_v * distance, 0.0, c.v_max) * _align(heading_err, c.turn_in_place)
         return v, w
 
     def track(self, xt: float, yt: float, dt: float) -> tuple[float, float]:
         """(v, w) toward a target given in the vehicle frame (x' ahead, y' to the left)."""
         return self.step(math.atan2(yt, xt), math.hypot(xt, yt), dt)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """float(np.clip(x, lo, hi)) for a scalar (NaN stays NaN), at a fraction of numpy's call cost."""
+    return float(min(max(x, lo), hi))
 
 
 def _align(err: float, limit: float) -> float:

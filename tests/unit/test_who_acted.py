@@ -53,7 +53,9 @@ def test_oddpg_actor_is_exactly_the_actor_of_the_same_weights_and_never_the_pid(
         inp = _inp(rng, LEFT)
         a = actor.act(inp.obs)
         cmd = alone.act(inp)
-        assert cmd == clip_command(float(a[0]), float(a[1])) and alone.last_source == "actor"
+        # the controller's forward pass is numpy's (npmlp.py): torch's to float32 rounding, not bit for bit
+        assert cmd == pytest.approx(clip_command(float(a[0]), float(a[1])), abs=1e-6)
+        assert alone.last_source == "actor"
         # on the same state the full controller hands over to the PID (w = +1): the actor alone does not
         assert oddpg.act(inp)[1] == pytest.approx(1.0) and oddpg.last_source == "pid"
         assert abs(cmd[1] - 1.0) > 1e-3

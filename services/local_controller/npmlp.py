@@ -1,0 +1,132 @@
+"""The learned controllers' forward passes in numpy, for the batch of one a controller runs per scan.
+
+torch costs about 90-180 us per forward of these small MLPs (124 -> 128 -> 128 -> 2) at batch one:
+module dispatch, tensor wrapping, no_grad, and a thread team per OS thread (see
+common.rl.networks.pin_one_thread). The same arithmetic in numpy takes about 10 us. The issue asks
+0.1 ms for the learned part; the actor and the Q-filter's critic together were 0.3 ms with torch.
+
+The arrays are views of the torch parameters (``Tensor.numpy()`` shares memory), so weights loaded
+in place (``load_state_dict``, an optimiser step, a trainer's broadcast through
+``load_state_tensors``) are seen at once; a module replaced outright is noticed and re-read.
+Training keeps torch (gradients, batches); results equal torch's to float32 rounding (within 1e-5,
+tests/unit/test_controller_npmlp.py), not bit for bit: the BLAS sums in another order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from torch import nn
+
+from common.rl.ddpg import DDPG
+from common.rl.dqn import DQN
+
+# (W.T, b) of a Linear, or an activation taking (h, whether h is ours to overwrite: not the caller's input)
+Layer = tuple[np.ndarray, np.ndarray] | Callable[[np.ndarray, bool], np.ndarray]
+
+
+def _relu(h: np.ndarray, own: bool) -> np.ndarray:
+    return np.maximum(h, 0.0, out=h) if own else np.maximum(h, 0.0)
+
+
+def _tanh(h: np.ndarray, own: bool) -> np.ndarray:
+    return np.tanh(h, out=h) if own else np.tanh(h)
+
+
+class NumpyMLP:
+    """An ``nn.Sequential`` of Linear / ReLU / Tanh layers (common.rl.networks.mlp) as numpy calls."""
+
+    def __init__(self, seq: nn.Sequential) -> None:
+        self.module = seq
+        self.layers: list[Layer] = []
+        for m in seq:
+            if isinstance(m, nn.Linear):
+                # W.T is a transposed view (no copy): x @ W.T + b is nn.Linear's own arithmetic
+                self.layers.append((m.weight.detach().numpy().T, m.bias.detach().numpy()))
+            elif isinstance(m, nn.ReLU):
+                self.layers.append(_relu)
+            elif isinstance(m, nn.Tanh):
+                self.layers.append(_tanh)
+            else:
+                raise TypeError(f"no numpy forward for {type(m).__name__}")
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        h = x
+        for layer in self.layers:
+            if type(layer) is tuple:
+                w, b = layer
+                h = h @ w + b
+            else:
+                h = layer(h, h is not x)
+        return h
+
+
+class NumpyDDPG:
+    """:meth:`DDPG.act` (no noise) and :meth:`DDPG.q` of a live agent, in numpy."""
+
+    def __init__(self, agent: DDPG) -> None:
+        self.agent = agent
+        self._mid = agent._mid.numpy()
+        self._half = agent._half.numpy()
+        self._bind()
+
+    def _bind(self) -> None:
+        a = self.agent
+        self.actor = NumpyMLP(a.actor.net)
+        self.critic = NumpyMLP(a.critic.net)
+        self.critic2 = NumpyMLP(a.critic2.net) if a.critic2 is not None else None
+
+    def _fresh(self) -> None:
+        a = self.agent
+        if (a.actor.net is not self.actor.module or a.critic.net is not self.critic.module
+                or (a.critic2 is not None) != (self.critic2 is not None)
+                or (a.critic2 is not None and a.critic2.net is not self.critic2.module)):
+            self._bind()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The actor's action for one observation (or a batch), in environment units."""
+        self._fresh()
+        a_n = self.actor(np.asarray(obs, np.float32))
+        return (a_n * self._half + self._mid).astype(np.float32)
+
+    def q_pair(self, obs: np.ndarray, a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
+        """[Q(obs, a1), Q(obs, a2)]: :meth:`q` of the two stacked rows the Q-filter compares, the
+        rows built in place (np.stack and np.concatenate were half the critic's time)."""
+        self._fresh()
+        n = self.agent.obs_dim
+        x = np.empty((2, n + self.agent.act_dim), np.float32)
+        x[:, :n] = obs
+        x[0, n:] = a1
+        x[1, n:] = a2
+        a_n = x[:, n:]
+        np.subtract(a_n, self._mid, out=a_n)
+        np.divide(a_n, self._half, out=a_n)
+        np.clip(a_n, -1.0, 1.0, out=a_n)
+        q = self.critic(x)[:, 0]
+        return q if self.critic2 is None else np.minimum(q, self.critic2(x)[:, 0])
+
+    def q(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Q(s, a) with a in environment units (the smaller of the twin critics when there are two)."""
+        self._fresh()
+        o = np.asarray(obs, np.float32)
+        a_n = np.clip((np.asarray(act, np.float32) - self._mid) / self._half, -1.0, 1.0)
+        x = np.concatenate([o, a_n], axis=-1)
+        q = self.critic(x)[..., 0]
+        return q if self.critic2 is None else np.minimum(q, self.critic2(x)[..., 0])
+
+
+class NumpyDQN:
+    """:meth:`DQN.q_values` and the greedy :meth:`DQN.act` of a live agent, in numpy."""
+
+    def __init__(self, agent: DQN) -> None:
+        self.agent = agent
+        self.qnet = NumpyMLP(agent.qnet)
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        if self.agent.qnet is not self.qnet.module:
+            self.qnet = NumpyMLP(self.agent.qnet)
+        return self.qnet(np.asarray(obs, np.float32))
+
+    def act(self, obs: np.ndarray) -> int:
+        return int(np.argmax(self.q_values(obs)))
