@@ -40,6 +40,8 @@ from services.mapper.core import Estimate, Localizer, compose, inverse, wrap
 class AmclConfig:
     n_global: int = 20000             # particles of a uniform spread
     n_track: int = 600                # particles once converged
+    candidates: int = 10              # a fresh spread scores this many uniform poses per particle on
+                                      # the first scan and keeps the likely ones (sensor resetting)
     beams: int = 40                   # beams per update, evenly picked from the scan
     sigma_hit: float = 0.10           # m: the likelihood field's Gaussian
     z_hit: float = 0.95
@@ -116,6 +118,7 @@ class ParticleFilter:
         """``n_global`` particles over the free cells at least ``clearance`` from any wall."""
         self._set(self._uniform(self.cfg.n_global))
         self._w_slow = self._w_fast = None
+        self._fresh = True
 
     def _uniform(self, n: int) -> np.ndarray:
         rows, cols = np.nonzero(self.field.dist > self.cfg.clearance)
@@ -193,6 +196,8 @@ class ParticleFilter:
         if not first and self._moved[0] < self.cfg.update_min_d and self._moved[1] < self.cfg.update_min_a:
             return False
         self._moved = (0.0, 0.0)
+        if self._fresh:
+            self._seed_from_scan(ranges, angles, range_min)
         ll = self.cfg.temper * self._scan_log_likelihood(
             np.asarray(ranges, np.float64), np.asarray(angles, np.float64), range_min)
         self.log_w = self.log_w + ll
@@ -211,6 +216,23 @@ class ParticleFilter:
                 particles[:n_random] = self._uniform(n_random)
             self._set(particles)
         return True
+
+    def _seed_from_scan(self, ranges: np.ndarray, angles: np.ndarray, range_min: float) -> None:
+        """Sensor resetting (Lenser & Veloso 2000): draw ``candidates`` times as many uniform poses,
+        weigh them by the first scan, and keep ``n_global`` of them by resampling, so that the true
+        pose's neighbourhood is not left to the luck of a sparse uniform draw."""
+        self._fresh = False
+        n = len(self.particles)
+        chunks, lls = [], []
+        for _ in range(self.cfg.candidates):
+            self._set(self._uniform(n))
+            chunks.append(self.particles)
+            lls.append(self.cfg.temper * self._scan_log_likelihood(
+                np.asarray(ranges, np.float64), np.asarray(angles, np.float64), range_min))
+        cand, ll = np.concatenate(chunks), np.concatenate(lls)
+        w = np.exp(ll - ll.max())
+        idx = systematic_resample(w / w.sum(), n, self.rng)
+        self._set(cand[idx].copy())
 
     def _track_fit(self, mean_ll: float) -> None:
         """Augmented MCL's short- and long-term averages of how well the scans fit (Probabilistic
