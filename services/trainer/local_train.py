@@ -29,7 +29,7 @@ the single-env actor, as before ``envs`` existed.
 Files in ``out``: ``log.jsonl`` (one "config" line; per episode: return, steps, outcome, pid_share, and
 its robot with N; per interval: losses, PID share, steps/s since the start (``sps``), the interval's env
 steps/s and updates/s over its training time, evaluations left out (``env_sps``, ``updates_per_s``,
-``train_s``), the window's rates; per evaluation: rates), ``weights.safetensors``
+``train_s``, and its CPU time ``cpu_s``), the window's rates; per evaluation: rates), ``weights.safetensors``
 (best), ``last.safetensors``, ``eval.json`` (final evaluation). The weights' metadata carries the loop's
 config and the algorithm options, so a file says how it was trained.
 """
@@ -178,10 +178,10 @@ def train(cfg: LocalTrainConfig, out: Path, progress: bool = True, **options: An
         nonlocal best
         ck = out / "last.safetensors"
         parts.save(ck, {"step": step, **meta})
-        t_eval = time.monotonic()
+        t_eval, cpu_eval = time.monotonic(), time.process_time()
         s = _evaluate(eval_env, cfg.algo, ck, cfg.eval_episodes, cfg.eval_seed + 50_000,
                       screen.task(f"evaluating step {step}", cfg.eval_episodes, transient=True))
-        rates.pause(time.monotonic() - t_eval)
+        rates.pause(time.monotonic() - t_eval, time.process_time() - cpu_eval)
         jl.write("eval", step=step, wall=time.monotonic() - t0, **s)
         screen.evaluated(step, s)
         if s["success_rate"] > best[0]:
@@ -275,23 +275,26 @@ def update_ratio(cfg: LocalTrainConfig) -> float:
 
 
 class _Rates:
-    """Env steps/s and updates/s per log interval, over training time only (evaluations paused out)."""
+    """Env steps/s and updates/s per log interval, over training time only (evaluations paused out), and
+    the process's CPU time in it (``cpu_s``): on a shared machine steps per CPU second compare where
+    wall-clock rates follow the other processes' load."""
 
     def __init__(self) -> None:
-        self.t = time.monotonic()
+        self.t, self.cpu = time.monotonic(), time.process_time()
         self.steps = self.updates = 0
-        self.paused = 0.0
+        self.paused = self.paused_cpu = 0.0
         self.last: dict[str, float] = {}
 
-    def pause(self, seconds: float) -> None:
+    def pause(self, seconds: float, cpu_seconds: float) -> None:
         self.paused += seconds
+        self.paused_cpu += cpu_seconds
 
     def interval(self, steps: int, updates: int) -> dict[str, float]:
-        now = time.monotonic()
+        now, cpu = time.monotonic(), time.process_time()
         dt = max(1e-9, now - self.t - self.paused)
         self.last = {"env_sps": (steps - self.steps) / dt, "updates_per_s": (updates - self.updates) / dt,
-                     "train_s": dt}
-        self.t, self.steps, self.updates, self.paused = now, steps, updates, 0.0
+                     "train_s": dt, "cpu_s": cpu - self.cpu - self.paused_cpu}
+        self.t, self.cpu, self.steps, self.updates, self.paused, self.paused_cpu = now, cpu, steps, updates, 0.0, 0.0
         return self.last
 
 
