@@ -60,45 +60,23 @@ def test_a_uniform_spread_keeps_clear_of_the_walls():
     assert np.isclose(np.exp(pf.log_w).sum(), 1.0)
 
 
-def wander(seed: int, world: str, steps: int):
-    """Drive ahead, turn away from what is in front; yield (localiser estimate, true pose)."""
-    from services.sim.core import OdomNoiseConfig, SimCore, SimRunner
-
-    core = SimCore(world, odom_noise=OdomNoiseConfig(0.02, math.radians(0.5)))
-    try:
-        g = core.grid
-        loc = GlobalLocalizer(GridMap(g.data, g.resolution, (g.origin_x, g.origin_y)), seed=seed)
-        run = SimRunner(core)
-        out = run.reset(seed=seed)
-        rng, turn = np.random.default_rng(seed), 0
-        for _ in range(steps):
-            odom = [m for _, m in out if m.__class__.__name__ == "Odometry"][-1]
-            scan = [m for _, m in out if m.__class__.__name__ == "LaserScan"][-1]
-            ranges = np.asarray(scan.ranges, np.float64)
-            ang = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
-            est = loc.update(odom.stamp, (odom.x, odom.y, odom.theta), ranges, ang, scan.range_min)
-            yield est, core.ground_truth(), loc
-            front = np.nan_to_num(ranges, nan=10.0, posinf=10.0)[90:270]
-            if turn == 0 and front.min() < 0.8:
-                turn = int(rng.integers(10, 30))
-            v, w = (0.0, 0.6) if turn else (0.3, 0.0)
-            turn = max(0, turn - 1)
-            out = run.lockstep({"r0": (v, w)})
-    finally:
-        core.close()
+def _global(core):
+    g = core.grid
+    return GlobalLocalizer(GridMap(g.data, g.resolution, (g.origin_x, g.origin_y)), seed=0)
 
 
 def test_global_localisation_in_arena_converges_within_30_s_of_driving():
-    for seed in (0, 2):  # 2: arena is near point-symmetric, and this drive first meets its mirror image
-        errs, loc = [], None
-        for est, gt, loc_now in wander(seed, "arena", 300):
-            loc = loc_now
-            errs.append((math.hypot(est.x - gt.x, est.y - gt.y),
-                         math.degrees(abs(math.remainder(est.theta - gt.theta, 2 * math.pi)))))
-        e = np.array(errs)
-        good = (e[:, 0] < 0.10) & (e[:, 1] < 3.0)
-        bad = np.nonzero(~good)[0]
-        settled = 0 if len(bad) == 0 else bad[-1] + 1  # from here on it stays within 10 cm / 3 deg
-        assert settled < 250, (seed, settled)  # within 25 s of the 30 s drive
-        assert loc is not None and loc.converged_at is not None and loc.losses == 0
-        assert not loc.searching
+    from services.mapper.drive import errors, settled_index, wander
+
+    for seed in (0, 2):
+        locs = []
+
+        def make(core, locs=locs):
+            locs.append(_global(core))
+            return locs[-1].update
+
+        steps = list(wander("arena", seed, 300, make))
+        pos, head = errors(steps)
+        assert settled_index(pos, head) < 250, (seed, settled_index(pos, head))  # within 25 s of 30
+        assert locs[0].converged_at is not None and locs[0].losses == 0 and not locs[0].searching
+        assert not any(s.collided for s in steps)
