@@ -234,7 +234,7 @@ def lidar_noise(ranges: np.ndarray, rng: np.random.Generator, lc: LidarConfig, r
     gone = out > lc.range_max  # inf (no return) included
     if lc.dropout > 0:
         gone |= rng.random(n) < lc.dropout
-    out[gone] = np.inf
+    np.putmask(out, gone, np.inf)  # out[gone] = inf, a little cheaper
     return out.astype(np.float32)
 
 
@@ -470,24 +470,23 @@ class SimCore:
         if self._tracks:
             self._place_movers()
         cfg = self.robot_cfg
-        before: dict[str, tuple[float, float, float]] = {}
+        moved: list[tuple[RobotState, float, float, float]] = []  # each driving robot, its pose before
         for st in self.robots.values():
             if st.collided:
                 continue
-            before[st.name] = st.x, st.y, st.theta
+            moved.append((st, st.x, st.y, st.theta))
             st.x, st.y, st.theta, st.v, st.w = step_kinematics(cfg, st.x, st.y, st.theta, st.v, st.w,
                                                                st.cmd_v, st.cmd_w, dt, st.braking)
             self._place_robot(st)
-        hits = {st.name: self._contact(st) for st in self.robots.values() if not st.collided}
-        for name, hit in hits.items():  # checked after everyone moved, so robot-robot contact is symmetric
+        # checked after everyone moved, so robot-robot contact is symmetric
+        hits = [(m, self._contact(m[0])) for m in moved]
+        for (st, x, y, th), hit in hits:
             if hit:
                 # the robot stops at its last free pose and stays there until reset
-                st = self.robots[name]
                 st.collided, st.collided_with = True, hit
                 st.v = st.w = 0.0
-                if name in before:
-                    st.x, st.y, st.theta = before[name]
-                    self._place_robot(st)
+                st.x, st.y, st.theta = x, y, th
+                self._place_robot(st)
         if self.odom_noise.enabled:
             for st in self.robots.values():
                 self._dead_reckon(st, dt)

@@ -311,7 +311,7 @@ class AgvNavEnv(gym.Env):
     def _sense(self, st: RobotState, scan: np.ndarray):
         """The second half: the scan taken after the drive, the reward, the observation."""
         self.last_scan = scan
-        self.min_range = float(scan.min())
+        self.min_range = float(np.minimum.reduce(scan))  # scan.min() without its wrapper
         self._bins.append(self._bin(scan))
         prev, self.distance = self.distance, math.hypot(self.goal[0] - st.x, self.goal[1] - st.y)
         self.steps += 1
@@ -349,7 +349,8 @@ class AgvNavEnv(gym.Env):
         cfg = self.obs_cfg
         if scan.dtype != np.float32 or scan.shape != (cfg.n_bins * cfg.beams_per_bin,):
             return bin_scan(scan, cfg)
-        b = np.fmin(scan, cfg.d_max).reshape(cfg.n_bins, cfg.beams_per_bin).sum(axis=1)
+        # np.add.reduce is what ndarray.sum calls, without its Python-level wrapper
+        b = np.add.reduce(np.fmin(scan, cfg.d_max).reshape(cfg.n_bins, cfg.beams_per_bin), axis=1)
         b /= cfg.beams_per_bin
         b /= cfg.d_max
         return b
