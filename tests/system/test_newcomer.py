@@ -141,38 +141,62 @@ def _nodes(rendezvous, ns, services, robot="r0"):
     return [first] + [Node(s, ZenohOptions(connect=(rendezvous,)), Keys(ns, robot)) for s in services[1:]]
 
 
-@pytest.mark.parametrize("alive, robot, said", [
-    (("sim", "global_planner"), "r0", "no controller (agv controller) alive for robot r0"),
-    (("sim",), "r0", "no planner (agv planner), no controller (agv controller) alive for robot r0"),
-    (("global_planner", "local_controller"), "r0", "no sim (agv sim) alive for robot r0"),
-    (("sim", "global_planner", "local_controller"), "r1", "no planner (agv planner), only one for r1"),
-])
-def test_goal_wait_says_which_part_of_the_stack_is_missing(rendezvous, ns, alive, robot, said):
-    """Liveliness tokens ({ns}/{robot}/alive/{service}/{id}) of stand-in nodes: `agv goal --wait`
-    names the parts that serve no node for its robot, at once and in its final line."""
-    from tests.conftest import child_env
+# what is alive, the robot those stand-in nodes serve, and what `agv goal` (for r0) must say
+MISSING_CASES = {
+    "no-controller": (("sim", "global_planner"), "r0", "no controller (agv controller) alive for robot r0"),
+    "sim-only": (("sim",), "r0", "no planner (agv planner), no controller (agv controller) alive for robot r0"),
+    "no-sim": (("global_planner", "local_controller"), "r0", "no sim (agv sim) alive for robot r0"),
+    "other-robot": (("sim", "global_planner", "local_controller"), "r1", "no planner (agv planner), only one for r1"),
+}
 
-    nodes = _nodes(rendezvous, ns, alive, robot)
+
+@pytest.fixture(scope="module")
+def goals_with_parts_missing():
+    """Each case's stand-in nodes on a rendezvous and namespace of its own, and its `agv goal --wait`
+    run, all at once: each run mostly waits (for a planner's subscription that never comes, then for
+    --timeout), so side by side they take the time of one. Also the whole stack alive, without --wait."""
+    import uuid
+
+    from tests.conftest import child_env, free_port
+
+    cases = {**{name: (alive, robot, ("--wait", "--timeout", "2")) for name, (alive, robot, _) in MISSING_CASES.items()},
+             "all-alive": (("sim", "global_planner", "local_controller"), "r0", ())}
+    nodes, runs = [], {}
     try:
-        r = _agv("goal", "1", "1", "--wait", "--timeout", "2", "--ns", ns, env=child_env(rendezvous))
+        for name, (alive, robot, extra) in cases.items():
+            rendezvous, ns = f"tcp/127.0.0.1:{free_port()}", "t" + uuid.uuid4().hex[:8]
+            nodes += _nodes(rendezvous, ns, alive, robot)
+            runs[name] = subprocess.Popen(AGV + ["goal", "1", "1", *extra, "--ns", ns],
+                                          env=child_env(rendezvous), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                          text=True)
+        done = {}
+        for name, p in runs.items():
+            out, err = p.communicate(timeout=60)
+            done[name] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
     finally:
+        for p in runs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
         for n in nodes:
             n.close()
+    return done
+
+
+@pytest.mark.parametrize("case", MISSING_CASES)
+def test_goal_wait_says_which_part_of_the_stack_is_missing(goals_with_parts_missing, case):
+    """Liveliness tokens ({ns}/{robot}/alive/{service}/{id}) of stand-in nodes: `agv goal --wait`
+    names the parts that serve no node for its robot, at once and in its final line."""
+    said = MISSING_CASES[case][2]
+    r = goals_with_parts_missing[case]
     assert r.returncode == 1
     warning = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
     assert len(warning) == 1 and said in warning[0], r.stderr
     assert "timeout" in r.stdout and said in r.stdout
 
 
-def test_goal_with_the_whole_stack_alive_warns_of_nothing(rendezvous, ns):
-    from tests.conftest import child_env
-
-    nodes = _nodes(rendezvous, ns, ("sim", "global_planner", "local_controller"))
-    try:
-        r = _agv("goal", "1", "1", "--ns", ns, env=child_env(rendezvous))
-    finally:
-        for n in nodes:
-            n.close()
+def test_goal_with_the_whole_stack_alive_warns_of_nothing(goals_with_parts_missing):
+    r = goals_with_parts_missing["all-alive"]
     assert r.returncode == 0 and "warning" not in r.stderr and "sent" in r.stderr, r.stderr
 
 
