@@ -177,6 +177,76 @@ def bench_vector(world: str, sizes: list[int], robot_steps: int = 1600, seed: in
     return out
 
 
+def env_stages(world: str, steps: int, seed: int = 0, rounds: int = 6) -> dict:
+    """Median us per env step (fast caster) of each stage, by a perf_counter around each stage's
+    function (~0.3 us per wrapper): the drive (SimCore.advance: movers, kinematics, contacts), the
+    cast (Lidar2D.cast, the bare caster's own call), the sensor model (SimCore.sense: bias, noise,
+    dropouts), binning, observation, info and reward; ``glue`` is the step's median minus those
+    medians (the calls between them). Resets are timed apart, per step of the run. Next to them
+    the bare cast's median on the same poses, cast back to back (what bench_env's baseline times):
+    the cast inside a step runs slower than back to back (caches the rest of the step evicts)."""
+    from services.sim.env import AgvNavEnv
+
+    env = AgvNavEnv(world, max_steps=500, lidar="fast")
+    core, lidar = env.core, env.core.lidar2d
+    times: dict[str, list[float]] = {}
+    poses: list[tuple] = []
+
+    def wrap(obj: object, name: str, key: str, record: bool = False) -> None:
+        f = getattr(obj, name)
+        times[key] = []
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            r = f(*a, **k)
+            times[key].append(time.perf_counter() - t0)
+            if record:
+                poses.append((*a[:3], list(a[3])))
+            return r
+        setattr(obj, name, timed)
+
+    wrap(core, "advance", "advance")
+    wrap(lidar, "cast", "cast", record=True)
+    wrap(core, "sense", "sensor_model")
+    # before commit 18980d8 the env binned through ObservationBuilder.push_scan
+    wrap(env, "_bin", "bin") if hasattr(env, "_bin") else wrap(env.obs_builder, "push_scan", "bin")
+    wrap(env, "_obs", "obs")
+    wrap(env, "_info", "info")
+    wrap(env, "_reward", "reward")
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    for v in times.values():
+        v.clear()
+    poses.clear()
+    step_t, reset_t, bare = [], 0.0, []
+    cast = type(lidar).cast.__get__(lidar)  # the unwrapped cast
+    for _ in range(rounds):  # in rounds, each with its bare casts: the load falls on both alike
+        for _ in range(max(steps // rounds, 1)):
+            a = rng.uniform(env.action_space.low, env.action_space.high)
+            t0 = time.perf_counter()
+            _, _, term, trunc, _ = env.step(a)
+            step_t.append(time.perf_counter() - t0)
+            if term or trunc:
+                n = {k: len(v) for k, v in times.items()}
+                t0 = time.perf_counter()
+                env.reset()
+                reset_t += time.perf_counter() - t0
+                for k, v in times.items():  # the reset's own calls are the reset's
+                    del v[n[k]:]
+        for x, y, th, movers in poses:
+            t0 = time.perf_counter()
+            cast(x, y, th, movers)
+            bare.append(time.perf_counter() - t0)
+        poses.clear()
+    env.close()
+    us = {k: round(float(np.median(v)) * 1e6, 1) for k, v in times.items()}
+    step = round(float(np.median(step_t)) * 1e6, 1)
+    return {"world": world, "steps": steps, "step_us": step, "stages_us": us,
+            "glue_us": round(step - sum(us.values()), 1), "reset_us_per_step": round(reset_t / len(step_t) * 1e6, 1),
+            "bare_cast_us": round(float(np.median(bare)) * 1e6, 1),
+            "non_cast_us": round(step - us["cast"], 1)}
+
+
 def profile_env(world: str, steps: int, seed: int = 0, top: int = 18) -> None:
     """Where env steps spend their time (cProfile, to stderr), per caster."""
     import cProfile
@@ -245,7 +315,15 @@ def main() -> None:
     ap.add_argument("--lockstep-steps", type=int, default=2000, help="0 skips the lockstep part")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile N env steps per caster (stderr)")
     ap.add_argument("--vector", default="1,4,16", help="AgvNavVectorEnv sizes to time ('' skips)")
+    ap.add_argument("--stages", type=int, default=0, metavar="N",
+                    help="only the per-stage medians of N env steps (fast caster), as JSON")
     a = ap.parse_args()
+    if a.stages:
+        from services.sim.pb import pybullet
+
+        pybullet()
+        emit(env_stages(a.world, a.stages))
+        return
     from rich.console import Console
     from rich.table import Table
 
