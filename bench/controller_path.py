@@ -108,7 +108,10 @@ def instrument(node: Any, t: StageTimer) -> None:
     # or the torch agent's where a controller has none
     policy = getattr(ctrl, "policy", None)
     t.wrap("actor", policy if policy is not None else getattr(ctrl, "agent", None), "act")
-    t.wrap("critic", policy if policy is not None else getattr(ctrl, "agent", None), "q")
+    if policy is not None and hasattr(policy, "q_pair"):
+        t.wrap("critic", policy, "q_pair")
+    else:
+        t.wrap("critic", policy if policy is not None else getattr(ctrl, "agent", None), "q")
     t.wrap("safety_cap", f, "_safety_cap")
     t.wrap("shield", f, "_shielded")
     t.wrap("status", f, "_status")

@@ -131,6 +131,8 @@ class WaypointFollower:
         self.tracker = MoverTracker()
         self.shield = MoverShield()
         self.points = np.zeros((0, 2), np.float32)
+        # (points, index, length of the path from that waypoint on): distance_to_goal's memo
+        self._rest_len: tuple[np.ndarray | None, int, np.floating] = (None, -1, np.float32(0.0))
         self.goal_id = ""
         self.state = "idle"
         self.detail = ""
@@ -256,7 +258,7 @@ class WaypointFollower:
                                  movers, zero)
             if done is not None:
                 return done
-        elif rec is not None:
+        elif rec is not None and rec.watching:
             rec.moved(self.distance_to_goal(odom))
         v, w = self._command(scan, odom, ranges)
         own = (v, w)  # the controller's command: what follows may change it (Twist.source says so)
@@ -427,7 +429,12 @@ class WaypointFollower:
         # remaining path: to the current waypoint, then along the rest
         rest = self.points[self.index:]
         d = math.hypot(rest[0][0] - odom.x, rest[0][1] - odom.y)
-        return float(d + np.linalg.norm(np.diff(rest, axis=0), axis=1).sum()) if len(rest) > 1 else float(d)
+        if len(rest) < 2:
+            return float(d)
+        memo = self._rest_len
+        if memo[0] is not self.points or memo[1] != self.index:  # it changes only with the index or path
+            memo = self._rest_len = (self.points, self.index, np.linalg.norm(np.diff(rest, axis=0), axis=1).sum())
+        return float(d + memo[2])
 
     def _status(self, stamp: float, odom: Odometry) -> NavStatus | None:
         due = self.state == "driving" and stamp - self._last_status >= self.cfg.status_period

@@ -14,52 +14,42 @@ tests/unit/test_controller_npmlp.py), not bit for bit: the BLAS sums in another 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 from torch import nn
 
 from common.rl.ddpg import DDPG
 from common.rl.dqn import DQN
 
-# (W.T, b) of a Linear, or an activation taking (h, whether h is ours to overwrite: not the caller's input)
-Layer = tuple[np.ndarray, np.ndarray] | Callable[[np.ndarray, bool], np.ndarray]
-
-
-def _relu(h: np.ndarray, own: bool) -> np.ndarray:
-    return np.maximum(h, 0.0, out=h) if own else np.maximum(h, 0.0)
-
-
-def _tanh(h: np.ndarray, own: bool) -> np.ndarray:
-    return np.tanh(h, out=h) if own else np.tanh(h)
-
 
 class NumpyMLP:
-    """An ``nn.Sequential`` of Linear / ReLU / Tanh layers (common.rl.networks.mlp) as numpy calls."""
+    """An ``nn.Sequential`` of Linear layers, each followed by at most one ReLU or Tanh
+    (common.rl.networks.mlp), as numpy calls: per layer h = h @ W.T + b, then the activation in place."""
 
     def __init__(self, seq: nn.Sequential) -> None:
         self.module = seq
-        self.layers: list[Layer] = []
+        self.layers: list[tuple[np.ndarray, np.ndarray, np.ufunc | None]] = []
         for m in seq:
             if isinstance(m, nn.Linear):
-                # W.T is a transposed view (no copy): x @ W.T + b is nn.Linear's own arithmetic
-                self.layers.append((m.weight.detach().numpy().T, m.bias.detach().numpy()))
-            elif isinstance(m, nn.ReLU):
-                self.layers.append(_relu)
-            elif isinstance(m, nn.Tanh):
-                self.layers.append(_tanh)
+                # W.T is a transposed view (no copy), so the parameters' in-place updates show here
+                self.layers.append((m.weight.detach().numpy().T, m.bias.detach().numpy(), None))
+            elif isinstance(m, (nn.ReLU, nn.Tanh)) and self.layers and self.layers[-1][2] is None:
+                w, b, _ = self.layers[-1]
+                self.layers[-1] = (w, b, _relu if isinstance(m, nn.ReLU) else np.tanh)
             else:
-                raise TypeError(f"no numpy forward for {type(m).__name__}")
+                raise TypeError(f"no numpy forward for {type(m).__name__} here")
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = x
-        for layer in self.layers:
-            if type(layer) is tuple:
-                w, b = layer
-                h = h @ w + b
-            else:
-                h = layer(h, h is not x)
+        for w, b, act in self.layers:
+            h = np.dot(h, w)  # a new array: the caller's x is never written
+            h += b
+            if act is not None:
+                act(h, out=h)
         return h
+
+
+def _relu(h: np.ndarray, out: np.ndarray) -> np.ndarray:
+    return np.maximum(h, 0.0, out=out)
 
 
 class NumpyDDPG:
@@ -73,22 +63,23 @@ class NumpyDDPG:
 
     def _bind(self) -> None:
         a = self.agent
+        self._modules = (a.actor, a.critic, a.critic2)
         self.actor = NumpyMLP(a.actor.net)
         self.critic = NumpyMLP(a.critic.net)
         self.critic2 = NumpyMLP(a.critic2.net) if a.critic2 is not None else None
 
     def _fresh(self) -> None:
-        a = self.agent
-        if (a.actor.net is not self.actor.module or a.critic.net is not self.critic.module
-                or (a.critic2 is not None) != (self.critic2 is not None)
-                or (a.critic2 is not None and a.critic2.net is not self.critic2.module)):
-            self._bind()
+        a, (actor, critic, critic2) = self.agent, self._modules
+        if a.actor is not actor or a.critic is not critic or a.critic2 is not critic2:
+            self._bind()  # a module replaced outright (not loaded in place): read it again
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The actor's action for one observation (or a batch), in environment units."""
         self._fresh()
-        a_n = self.actor(np.asarray(obs, np.float32))
-        return (a_n * self._half + self._mid).astype(np.float32)
+        a = self.actor(np.asarray(obs, np.float32))
+        a *= self._half  # float32 throughout, as DDPG.act's (a_n * half + mid).astype(float32)
+        a += self._mid
+        return a
 
     def q_pair(self, obs: np.ndarray, a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
         """[Q(obs, a1), Q(obs, a2)]: :meth:`q` of the two stacked rows the Q-filter compares, the
@@ -102,7 +93,8 @@ class NumpyDDPG:
         a_n = x[:, n:]
         np.subtract(a_n, self._mid, out=a_n)
         np.divide(a_n, self._half, out=a_n)
-        np.clip(a_n, -1.0, 1.0, out=a_n)
+        np.maximum(a_n, -1.0, out=a_n)  # clamp(-1, 1), NaN kept
+        np.minimum(a_n, 1.0, out=a_n)
         q = self.critic(x)[:, 0]
         return q if self.critic2 is None else np.minimum(q, self.critic2(x)[:, 0])
 

@@ -149,6 +149,12 @@ class Recovery:
         self.running = None
         self._reanchor = self._anchor is not None
 
+    @property
+    def watching(self) -> bool:
+        """Whether :meth:`moved` has anything to do (a stall began and the robot is not unstuck yet):
+        the follower works out the remaining distance only then."""
+        return self._anchor is not None
+
     def moved(self, remaining: float) -> None:
         """Driving normally with ``remaining`` metres of plan to go: once that is ``progress_reset``
         less than when the stalls began, the robot is unstuck and the order starts afresh."""
