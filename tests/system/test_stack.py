@@ -144,14 +144,25 @@ def test_distributed_eval_equals_in_process(tmp_path, rendezvous):
     full = load_scenarios(resolve_scenarios("arena_dynamic"))
     small = tmp_path / "few.json"
     save_scenarios(Scenarios(full.world, 40.0, full.episodes[:4]), small)
-    outs = {}
+    # the two runs side by side: the in-process one needs no bus, the distributed one is lockstep
+    # (its result does not depend on how fast each process gets the CPU)
+    runs = {}
     for mode in ("in", "dist"):
-        out = tmp_path / f"{mode}.json"
-        args = ["eval", str(small), "--planner", "sac", "--controller", "oddpg", "--out", str(out)]
-        r = subprocess.run(AGV + args + (["--distributed"] if mode == "dist" else []), env=child_env(rendezvous),
-                           capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr[-3000:]
-        outs[mode] = json.loads(out.read_text())["episodes"]
+        args = ["eval", str(small), "--planner", "sac", "--controller", "oddpg", "--out", str(tmp_path / f"{mode}.json")]
+        runs[mode] = subprocess.Popen(AGV + args + (["--distributed"] if mode == "dist" else []),
+                                      env=child_env(rendezvous), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      text=True)
+    outs = {}
+    try:
+        for mode, p in runs.items():
+            _, err = p.communicate(timeout=300)
+            assert p.returncode == 0, err[-3000:]
+            outs[mode] = json.loads((tmp_path / f"{mode}.json").read_text())["episodes"]
+    finally:
+        for p in runs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     for a, b in zip(outs["in"], outs["dist"], strict=True):
         assert a["outcome"] == b["outcome"]
         assert a["time"] == pytest.approx(b["time"], abs=1e-6)
