@@ -58,7 +58,8 @@ class AmclConfig:
     converged_theta: float = math.radians(4.0)
     lost_after: int = 20              # failed or inconsistent scans in a row before the tracker gives up
     inlier_dist: float = 0.15         # m: a beam's end point this close to a wall agrees with the map
-    min_inliers: float = 0.7          # share of returns that must agree while tracking
+    min_inliers: float = 0.85         # share of returns that must agree while tracking (~1.0 on the right
+                                      # map with the sim's lidar noise; 0.6-0.8 on another place's map)
     alpha_slow: float = 0.001         # augmented MCL (AMCL's recovery_alpha_slow / _fast): random
     alpha_fast: float = 0.1           # particles join when the scans fit worse than they used to
 

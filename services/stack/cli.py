@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from common.node import setup_logging
-from services.cliutil import ZenohArgs, fail, zenoh_block
+from services.cliutil import ZenohArgs, fail, odom_noise_option, zenoh_block
 from services.local_controller.core import CONTROLLERS
 
 CONTROLLER_CHOICES = tuple(CONTROLLERS)  # the controller registry's names
@@ -350,7 +350,7 @@ def _run_eval(runner, scen, limit: int, label: str):
 
     eps = scen.episodes[:limit] if limit > 0 else scen.episodes
     results = []
-    counts = {"reached": 0, "collision": 0, "timeout": 0, "no_path": 0}
+    counts = {"reached": 0, "collision": 0, "timeout": 0, "no_path": 0, "lost": 0}
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[stats]}"), transient=False) as prog:
         task = prog.add_task(label, total=len(eps), stats="")
@@ -382,6 +382,12 @@ def eval_cmd(
     limit: Annotated[int, typer.Option(help="only the first N episodes (0 = all)")] = 0,
     planner_weights: Annotated[str | None, typer.Option(help="planner safetensors")] = None,
     controller_weights: Annotated[str | None, typer.Option(help="controller safetensors")] = None,
+    map_file: Annotated[str | None, typer.Option("--map", help="plan on a built map (map_server YAML from agv map) "
+                                                 "instead of the world's own raster")] = None,
+    localize: Annotated[bool, typer.Option("--localize", help="drive on the pose localised on the map from the "
+                                           "scans (odometry drifts: --odom-noise, default 0.02,0.5)")] = False,
+    odom_noise: Annotated[str | None, typer.Option("--odom-noise", help="VELOCITY_ERROR,DRIFT_DEG_S "
+                                                   "(e.g. 0.02,0.5); off unless --localize")] = None,
 ) -> None:
     """Evaluate planner x controller on a scenario set; prints a summary table, writes the JSON."""
     import json
@@ -398,13 +404,20 @@ def eval_cmd(
     except ScenarioError as e:
         fail(str(e))
     _check_world(scen.world)
-    runner = _make_runner(scen.world, planner, controller, distributed, planner_weights, controller_weights)
+    noise = odom_noise_option(odom_noise) if odom_noise else None
+    if (map_file or localize or noise) and distributed:
+        fail("--map, --localize and --odom-noise run in process: leave out --distributed")
+    if map_file:
+        _check_map_file(map_file)
+    runner = _make_runner(scen.world, planner, controller, distributed, planner_weights, controller_weights,
+                          map_file=map_file, localize=localize, odom_noise=noise)
     try:
         results = _run_eval(runner, scen, limit, f"{scen.world} {planner}+{controller}")
     finally:
         runner.close()
     summary = summarize(results)
     doc = {"world": scen.world, "planner": planner, "controller": controller, "distributed": distributed,
+           "map": map_file, "localize": localize, "odom_noise": list(runner.odom_noise) if localize or noise else None,
            "time_limit": scen.time_limit, "summary": summary, "episodes": [r.to_json() for r in results]}
     path = _out_path(out, "eval")
     path.write_text(json.dumps(doc, indent=1) + "\n")
@@ -412,7 +425,16 @@ def eval_cmd(
     print(f"results written to {path}", file=sys.stderr)
 
 
-def _make_runner(world, planner, controller, distributed, planner_weights, controller_weights):
+def _check_map_file(path: str) -> None:
+    from common.grid import load_map_server
+
+    try:
+        load_map_server(path)
+    except (ValueError, OSError) as e:
+        fail(f"--map: {e}")
+
+
+def _make_runner(world, planner, controller, distributed, planner_weights, controller_weights, **in_process):
     from services.cliutil import weights_mismatch
 
     for path, part, algo in ((planner_weights, "planner", planner), (controller_weights, "controller", controller)):
@@ -426,7 +448,7 @@ def _make_runner(world, planner, controller, distributed, planner_weights, contr
             return DistributedStack(world, planner, controller, planner_weights, controller_weights)
         from services.stack.core import NavStack
 
-        return NavStack(world, planner, controller, planner_weights, controller_weights)
+        return NavStack(world, planner, controller, planner_weights, controller_weights, **in_process)
     except ValueError as e:  # bad weights file, unknown world
         fail(str(e))
 

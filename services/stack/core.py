@@ -14,6 +14,15 @@ and a distributed run give the same outcomes for the same seeds:
 5. the episode ends when the follower reports "reached", the sim reports a collision, the planner
    finds no path, or the time limit (sim time) passes.
 
+On a built map (``map_file``, a map_server YAML from ``agv map``) the planner plans on that map
+instead of the world's raster. With ``localize`` the sim's odometry drifts (``odom_noise``, 2 % /
+0.5 deg/s unless given) and the follower drives on the pose a localiser estimates from the scans
+against the map (services/mapper/amcl.GlobalLocalizer, told each episode's start pose as an
+operator would with ``--initial-pose``); its velocities stay the odometry's. A localiser that loses
+its track (its scans stop agreeing with the map) stops the robot: the episode ends "lost". The
+metrics (path length, clearance, collisions) always use the sim's true pose, and SPL's shortest
+path stays the one on the world's own raster.
+
 Every executed Twist says who decided it (``source``); the episode's tally of them gives its
 ``pid_share`` and ``override_share``. The distributed runner counts the same Twists off the bus.
 """
@@ -34,6 +43,7 @@ from services.local_controller.core import CommandTally
 from services.stack.metrics import Episode, EpisodeResult, plan_stage
 
 DIRECT = "direct"
+LOCALIZE_ODOM_NOISE = (0.02, 0.5)  # 2 % velocity error, 0.5 deg/s heading drift (issue 17's setting)
 
 
 @dataclass
@@ -112,19 +122,29 @@ class ShortestPaths:
 class NavStack:
     def __init__(self, world: str, planner: str = "sac", controller: str = "oddpg",
                  planner_weights: str | None = None, controller_weights: str | None = None,
-                 robot: str = "r0", margin: float | None = None) -> None:
+                 robot: str = "r0", margin: float | None = None, map_file: str | None = None,
+                 localize: bool = False, odom_noise: tuple[float, float] | None = None) -> None:
+        from common.grid import load_map_server
         from services.local_controller.core import make_controller
         from services.local_controller.follower import WaypointFollower
-        from services.sim.core import SimCore, SimRunner
+        from services.sim.core import OdomNoiseConfig, SimCore, SimRunner
 
         self.robot = robot
-        self.core = SimCore(world, robots=(robot,))
+        if localize and odom_noise is None:
+            odom_noise = LOCALIZE_ODOM_NOISE
+        noise = OdomNoiseConfig(odom_noise[0], math.radians(odom_noise[1])) if odom_noise else OdomNoiseConfig()
+        self.core = SimCore(world, robots=(robot,), odom_noise=noise)
         self.sim = SimRunner(self.core)
         self.planner_name = planner
         self.planner = make_stack_planner(planner, planner_weights, margin)
-        self.grid_msg = self.core.occupancy_grid()
+        true_map = self.core.occupancy_grid()
+        self.built_map = load_map_server(map_file) if map_file else None
+        self.grid_msg = self.built_map.to_message() if self.built_map is not None else true_map
         self.planner.set_map(self.grid_msg)
-        self.shortest = ShortestPaths(self.grid_msg)
+        self.shortest = ShortestPaths(true_map)  # SPL's reference: the world's own raster
+        self.localize = localize
+        self.odom_noise = odom_noise or (0.0, 0.0)
+        self.known_map = self.built_map if self.built_map is not None else GridMap.from_message(true_map)
         self.follower = WaypointFollower(make_controller(controller, controller_weights))
         self.tally = CommandTally()  # the current episode's executed commands by source
         self.stages: list[str] = []
@@ -157,6 +177,8 @@ class NavStack:
         self.stages: list[str] = []  # per plan: the planner stage that produced it
         odom, scan = self._latest(self.sim.reset(seed=ep.seed, start=ep.start, goal=ep.goal))
         assert odom is not None and scan is not None
+        locate = self._localiser(ep) if self.localize else None
+        truth = self._truth(odom)
         self.planner.clear_obstacles()  # as the planner node does when sim time goes back
         shortest = self.shortest(ep.start, ep.goal)
         path, plan_ms = self._plan(ep.start, ep.goal, 0.0, goal_id)
@@ -172,7 +194,13 @@ class NavStack:
         self.follower.set_path(path)
         outcome = "timeout"
         while odom.stamp < time_limit - 1e-9:
-            res = self.follower.step(scan, odom)
+            pose = odom
+            if locate is not None:
+                pose = locate(odom, scan)
+                if pose is None:
+                    outcome = "lost"
+                    break
+            res = self.follower.step(scan, pose)
             st = res.status
             if st is not None and st.state == "reached":
                 outcome = "reached"
@@ -189,17 +217,18 @@ class NavStack:
                 plan_times.append(ms)
                 if trace is not None:
                     trace.plans.append(np.asarray(new_path.points))
-            prev = odom
+            prev = truth
             self.tally.add(res.twist.source)  # executed from here on (a reached / failed step is not)
             odom2, scan2 = self._latest(self.sim.lockstep({self.robot: (res.twist.v, res.twist.w)}))
             odom, scan = odom2 or odom, scan2 or scan
-            driven += math.hypot(odom.x - prev.x, odom.y - prev.y)
-            min_clear = min(min_clear, self._clearance(odom, scan, radius))
+            truth = self._truth(odom)
+            driven += math.hypot(truth.x - prev.x, truth.y - prev.y)
+            min_clear = min(min_clear, self._clearance(truth, scan, radius))
             if trace is not None:
-                trace.poses.append((odom.x, odom.y))
+                trace.poses.append((truth.x, truth.y))
                 trace.movers.append([(m[0], m[1]) for m in self.mover_positions()])
             if on_step is not None:
-                on_step(odom)
+                on_step(truth)
             if self.core.state(self.robot).collided:
                 outcome = "collision"
                 break
@@ -209,6 +238,28 @@ class NavStack:
                     break
                 self.follower.set_path(new_path)
         return self._result(outcome, odom, driven, shortest, replans, min_clear, plan_times, ep)
+
+    def _truth(self, odom: Odometry) -> Odometry:
+        """The sim's true pose: the odometry itself unless it drifts."""
+        return self.core.ground_truth(self.robot) if self.core.odom_noise.enabled else odom
+
+    def _localiser(self, ep: Episode) -> Callable[[Odometry, LaserScan], Odometry | None]:
+        """A fresh localiser told the episode's start; per scan the odometry with the estimated pose
+        in place of the dead-reckoned one, or None once the track is lost."""
+        from services.mapper.amcl import GlobalLocalizer
+
+        loc = GlobalLocalizer(self.known_map, seed=ep.seed & 0xFFFFFFFF,
+                              initial=(float(ep.start[0]), float(ep.start[1]), float(ep.start[2])))
+
+        def locate(odom: Odometry, scan: LaserScan) -> Odometry | None:
+            ranges = np.asarray(scan.ranges, np.float64)
+            angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
+            est = loc.update(odom.stamp, (odom.x, odom.y, odom.theta), ranges, angles, scan.range_min)
+            if loc.searching:
+                return None
+            return Odometry(odom.stamp, est.x, est.y, est.theta, odom.v, odom.w)
+
+        return locate
 
     def mover_positions(self) -> list[tuple[float, float]]:
         return [(float(x), float(y)) for x, y in self.core.mover_xy]

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-OUTCOMES = ("reached", "collision", "timeout", "no_path")
+OUTCOMES = ("reached", "collision", "timeout", "no_path", "lost")  # lost: the localiser lost its track
 
 
 class ScenarioError(ValueError):
@@ -189,6 +189,7 @@ def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
         "collision_rate": rate["collision"],
         "timeout_rate": rate["timeout"],
         "no_path_rate": rate["no_path"],
+        "lost_rate": rate["lost"],
         "spl": sum(spl_term(r) for r in results) / n,
         "mean_time_to_goal": _mean([r.time for r in reached]),
         "mean_path_length": _mean([r.path_length for r in reached]),
