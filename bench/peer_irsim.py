@@ -24,6 +24,11 @@ this interpreter), so IR-SIM may live in a venv of its own::
 
 When that interpreter cannot ``import irsim`` it prints ``{"skipped": true, ...}`` and exits 0.
 JSON on stdout, nothing else; bad arguments: one line on stderr, exit 2.
+
+Measured (3 runs of 2000 steps, a shared and busy 2-core machine, commit 10a225b): AgvNavEnv
+~2000-4000 steps/s, IR-SIM 2.12 ~150-290 steps/s (its lidar intersects each beam with shapely
+geometry: ~4-6 ms a step), median ratio 14.0 (runs 14.0, 9.7, 14.3; 15.0 before this commit's env
+changes, on a less busy moment: the ratio is the load-independent figure). Target >= 3: met.
 """
 
 from __future__ import annotations

@@ -15,9 +15,34 @@
    with the same seed and commands). Target: >= 50%.
 
 Usage: ``python bench/sim.py [--world arena_dynamic] [--env-steps 3000] [--lockstep-steps 2000]
-[--profile N]`` (``--lockstep-steps 0`` skips part 2; ``--profile N`` prints where N env steps of
-each caster spend their time to stderr). Loopback only: the zenoh processes meet on a free
-127.0.0.1 port.
+[--profile N] [--stages N]`` (``--lockstep-steps 0`` skips part 3; ``--profile N`` prints where N
+env steps of each caster spend their time to stderr; ``--stages N`` prints only the per-stage
+medians below, as JSON). Loopback only: the zenoh processes meet on a free 127.0.0.1 port.
+
+Where a ``fast`` env step goes (``--stages 3000``, arena_dynamic, median us per step, the median
+of 3 runs alternated with the code before on a shared 2-core machine; before = commit 4bfad5e,
+after = 10a225b):
+
+    stage                                   before   after
+    drive (advance: movers, kinematics,      22.2    19.6   contact tests only the statics near
+      contacts)                                             the robot (a list kept within 0.25 m)
+    cast (Lidar2D.cast inside the step)     182.0   167.4   the caster itself is unchanged
+    sensor model (bias, noise, dropouts)     25.8    23.6   360 Gaussian draws alone are ~5.5 us
+    bins (40 x 3)                            19.5    11.9   fmin + add.reduce + 2 divisions
+    observation (target, concat, clip)       10.9     9.9
+    info, reward                              3.7     3.0
+    glue (the calls between)                 27.4    23.0
+    step                                    292.6   258.4
+    resets, per step of the run              75.6    35.6   targets from cached candidates, the
+                                                            start checked once per world
+    bare cast, back to back, same poses     147.6   136.8
+
+What remains short of env >= 0.9 x the bare cast (it reaches ~0.5-0.6): ~90 us per step that is
+not the cast (drive ~20, sensor model ~24, bins + observation ~22, glue ~23) against a ~137 us
+cast, and the cast inside a step runs ~25-30 us slower than the same casts back to back (the rest
+of the step evicts its caches), which no change outside the caster can win back. The pybullet
+world is not stepped (robots and movers are kinematic: bodies are moved only where a contact or
+ray test reads them), so no stepSimulation cost is left to cut.
 """
 
 from __future__ import annotations
