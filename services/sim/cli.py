@@ -27,6 +27,8 @@ def sim(
     odom_drift: Annotated[float, typer.Option(
         "--odom-drift", help="odometry noise: heading drift in rad/s, sign drawn per reset (0.0087 = 0.5 deg/s; 0 = off); "
                              "with odometry noise the true pose goes out on {ns}/{robot}/ground_truth")] = 0.0,
+    serve_map: Annotated[bool, typer.Option("--map/--no-map", help="serve the world's raster on {ns}/map (leave "
+                                            "it to agv localize --map when the stack drives on a built map)")] = True,
     list_worlds: Annotated[bool, typer.Option("--list-worlds", help="print the shipped worlds and exit")] = False,
     snapshot: Annotated[str | None, typer.Option("--snapshot", help="write a top view of the world to this PNG and exit")] = None,
     zenoh: ZenohArgs = ZenohArgs(),
@@ -65,7 +67,7 @@ def sim(
     from services.sim.node import SimNode, SimNodeConfig
 
     try:
-        cfg = SimNodeConfig(clock=clock, rtf=rtf, seed=seed, duration=duration)
+        cfg = SimNodeConfig(clock=clock, rtf=rtf, seed=seed, duration=duration, serve_map=serve_map)
         odom_noise = OdomNoiseConfig(velocity_error=odom_vel_error, heading_drift=odom_drift)
     except ValueError as e:
         fail(str(e))

@@ -64,6 +64,7 @@ class SimNodeConfig:
     duration: float = 0.0  # s of sim time to run, 0 = until stopped
     announce_period: float = 0.25  # wall s between re-publishing a scan lockstep still waits on
     teleop_hold: float = 0.5  # wall s a teleop Twist holds its robot against other commands (mux.py)
+    serve_map: bool = True  # the world's raster on {ns}/map; off when a built map is served (agv localize)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -100,7 +101,7 @@ class SimNode:
         self.stats_period = self.node.stats_period
         self._next_stats = time.monotonic() + self.stats_period
         self._collided: set[str] = set()
-        self._map_pub = self.node.latched(Keys(ns, robots[0]).map, OccupancyGrid)
+        self._map_pub = self.node.latched(Keys(ns, robots[0]).map, OccupancyGrid) if cfg.serve_map else None
         # realtime: best-effort latest-wins sensors (DESIGN.md section 3). Lockstep: every scan is a
         # step the controller must answer, so nothing may be dropped: reliable with BLOCK congestion
         # control (zenoh's DROP gives up after 1 ms of a full queue, which a busy machine hits)
@@ -240,7 +241,8 @@ class SimNode:
 
     def run(self) -> None:
         self.node.install_signal_handlers()
-        self._map_pub.put(self.core.occupancy_grid())
+        if self._map_pub is not None:
+            self._map_pub.put(self.core.occupancy_grid())
         self._publish(self.runner.reset(self.cfg.seed))
         log.info("sim %s: robots %s, clock %s%s", self.core.world.name, ", ".join(self.keys), self.cfg.clock,
                  f" x{self.cfg.rtf:g}" if self.cfg.clock == "realtime" else "")
