@@ -207,7 +207,8 @@ def _compile_to_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
 def _compile_build(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
     plan = _PLANS[cls]
     env: dict[str, Any] = {"cls": cls, "READS": cls.READS, "slow": _build, "new": object.__new__,
-                           "DecodeError": DecodeError, "MAX_STRING": MAX_STRING}
+                           "DecodeError": DecodeError, "MAX_STRING": MAX_STRING,
+                           "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS, "frombuffer": np.frombuffer}
     names = [name for name, _ in plan]
     xs = [f"x{i}" for i in range(len(plan))]
     lines = ["def build(d):",
@@ -224,7 +225,19 @@ def _compile_build(cls: type[Message]) -> Callable[[dict[str, Any]], Message]:
         kind = _kind(cls.__dataclass_fields__[name])
         x = f"x{i}"
         if kind == "array":
-            lines.append(f"    {x} = c{i}({x})")
+            dtype, ndim, cols, finite = meta["array"]
+            if ndim == 1 and not (finite and dtype.kind == "f"):  # a scan's ranges: inline
+                env[f"dt{i}"] = dtype
+                lines += [f"    if (type({x}) is dict and len({x}) == 3 and type(s_ := {x}.get('shape')) is list",
+                          f"            and len(s_) == 1 and type(b_ := {x}.get('data')) is bytes",
+                          f"            and {x}.get('dtype') == {dtype.str!r} and type(n_ := s_[0]) is int",
+                          f"            and 0 <= n_ <= MAX_ARRAY_ELEMENTS and len(b_) == n_ * {dtype.itemsize}"
+                          + (f" and n_ == {cols}" if cols is not None else "") + "):",
+                          f"        {x} = frombuffer(b_, dt{i})",
+                          "    else:",
+                          f"        {x} = c{i}({x})"]
+            else:
+                lines.append(f"    {x} = c{i}({x})")
             continue
         if kind == "float":  # x - x is 0.0 for a finite float only (inf and nan give nan)
             test = f"type({x}) is not float or {x} - {x} != 0.0"
@@ -315,11 +328,32 @@ def _build(cls: type[M], d: dict[str, Any]) -> M:
 
 def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     """Decode a payload that must be an ``expected`` message."""
-    d = _unpack(payload)
-    t = d.get("_type")
-    if t != expected.TYPE:
-        raise DecodeError(f"expected {expected.TYPE}, got _type {t!r}")
-    return _BUILD[expected](d)
+    return _DECODERS[expected](payload)  # type: ignore[return-value]
+
+
+def decoder(expected: type[M]) -> Callable[[bytes | bytearray | memoryview], M]:
+    """``decode(payload, expected)`` as one function of the payload (a subscriber's, per message)."""
+    return _DECODERS[expected]  # type: ignore[return-value]
+
+
+def _compile_decoder(cls: type[Message]) -> Callable[[bytes | bytearray | memoryview], Message]:
+    build, type_name, unpackb = _BUILD[cls], cls.TYPE, msgpack.unpackb
+
+    def decode_one(payload: bytes | bytearray | memoryview) -> Message:  # _unpack, inline
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise DecodeError(f"payload of {len(payload)} bytes is over the bound {MAX_PAYLOAD_BYTES}")
+        try:
+            d = unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+        except Exception as e:
+            raise DecodeError(f"not a msgpack payload: {type(e).__name__}") from None
+        if type(d) is not dict:
+            raise DecodeError("payload is not a msgpack map")
+        t = d.get("_type")
+        if t != type_name:
+            raise DecodeError(f"expected {type_name}, got _type {t!r}")
+        return build(d)
+
+    return decode_one
 
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
@@ -334,6 +368,7 @@ def decode_any(payload: bytes | bytearray | memoryview) -> Message:
 
 _TO_MAP = {cls: _compile_to_map(cls) for cls in _PLANS}
 _BUILD = {cls: _compile_build(cls) for cls in _PLANS}
+_DECODERS = {cls: _compile_decoder(cls) for cls in _PLANS}
 
 
 def to_jsonable(msg: Message, max_items: int = 16) -> dict[str, Any]:

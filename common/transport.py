@@ -12,7 +12,6 @@ decodes, validates and calls the user's handler.
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import os
@@ -386,7 +385,7 @@ class Subscriber(Generic[M]):
         self._raw = raw
         self._counts: KeyStats | None = None  # created by the first message, as Stats does
         self._decode: Callable[[bytes], Any] = (
-            functools.partial(codec.decode, expected=msg_type) if msg_type else codec.decode_any)
+            codec.decoder(msg_type) if msg_type else codec.decode_any)
         # while a fetch_latest query runs, it and the worker take turns (a lock) and the first
         # delivery stops it (an Event); once it has ended (or with no fetch) a message costs neither
         self._fetching = fetch_latest
