@@ -43,13 +43,20 @@ def bin_scan(ranges: np.ndarray, cfg: ObservationConfig = ObservationConfig()) -
     r = np.asarray(ranges, dtype=np.float32)
     if r.shape != (cfg.n_beams,):
         raise ValueError(f"expected {cfg.n_beams} beams, got shape {r.shape}")
-    r = np.where(np.isfinite(r) & (r <= cfg.d_max), r, cfg.d_max)
+    # fmin maps NaN, +inf and anything beyond d_max to d_max in one call; only a -inf range (which is
+    # missing too) stays, and shows as a -inf bin: then the two-step mask does it as it always did
+    bins = _bin_sums(np.fmin(r, cfg.d_max), cfg)
+    if not np.minimum.reduce(bins) > -np.inf:
+        bins = _bin_sums(np.where(np.isfinite(r) & (r <= cfg.d_max), r, cfg.d_max), cfg)
+    bins /= cfg.d_max
+    return bins
+
+
+def _bin_sums(r: np.ndarray, cfg: ObservationConfig) -> np.ndarray:
     # sum / n is np.mean's own arithmetic (a float32 sum, one division): the same bits, without
     # mean's Python-level wrapper (a tenth of an env step's non-lidar time); np.add.reduce is what
     # .sum() calls, without its wrapper either, and the division of float32s is float32 already
-    bins = np.add.reduce(r.reshape(cfg.n_bins, cfg.beams_per_bin), axis=1) / cfg.beams_per_bin
-    bins /= cfg.d_max
-    return bins
+    return np.add.reduce(r.reshape(cfg.n_bins, cfg.beams_per_bin), axis=1) / cfg.beams_per_bin
 
 
 class ObservationBuilder:

@@ -264,7 +264,7 @@ class WaypointFollower:
         own = (v, w)  # the controller's command: what follows may change it (Twist.source says so)
         if c.safety_stop:
             wanted = v
-            v = self._safety_cap(scan, ranges, v)
+            v = self._safety_cap(scan, ranges, v, min_r)
             if wanted - v > 0.05 and v < 0.05:
                 w = self._spin_recovery(odom, w)
             # held still against the controller's wish, and not turning out of it either: a stall
@@ -277,10 +277,27 @@ class WaypointFollower:
         src = command_source(own, (v, w), self.controller.last_source)
         return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source=src), self._status(scan.stamp, odom))
 
-    def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float) -> float:
+    def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float, min_r: float | None = None) -> float:
+        """v after the front stop and the braking cap; ``min_r``: the scan's nearest finite return, if known."""
         if self._front_min(scan, ranges) < self.cfg.safety_min:
             return 0.0  # hard stop of forward motion; rotation in place is still allowed
+        if not v > 0.0 or self._braking_clear(v, _finite_min(ranges) if min_r is None else min_r):
+            return v  # what min(v, braking speed) gives: the cap cannot bind (the cap is >= 0)
         return min(v, self._braking_speed(scan, ranges))
+
+    def _braking_clear(self, v: float, min_r: float) -> bool:
+        """Whether every return is so far that the braking cap is surely above v (open space).
+
+        A return the disc would sweep (x > 0, |y| < reach) at range r has x = sqrt(r^2 - y^2) >
+        sqrt(r^2 - reach^2) and travel = x - sqrt(reach^2 - y^2) > sqrt(r^2 - reach^2) - reach, so
+        with r >= min_r the cap is above sqrt(2 decel (that - brake_margin)). The 1e-6 m given away
+        covers the float rounding of the exact computation many times over; v > 0 here."""
+        c = self.cfg
+        reach = c.robot_radius + 0.02
+        if not (c.decel > 0.0 and min_r > reach and math.isfinite(min_r)):
+            return min_r == math.inf and c.decel > 0.0  # no finite return at all: nothing to brake for
+        gap = math.sqrt(min_r * min_r - reach * reach) - reach - c.brake_margin - 1e-6
+        return gap > 0.0 and math.sqrt(2.0 * c.decel * gap) > v * (1.0 + 1e-9)
 
     def _shielded(self, v: float, w: float, odom: Odometry, movers) -> tuple[float, float]:
         c = self.cfg
@@ -353,11 +370,12 @@ class WaypointFollower:
         """The largest v from which the robot still stops before the nearest return in its path."""
         c = self.cfg
         b = self._beams(scan, ranges)
+        r = ranges.astype(np.float64)  # exact; float32 * float64 would cast the same way, per call and slower
         if b.nonzero:  # an inf or NaN range gives an inf or NaN x or y: never "ahead" below
-            x, y = ranges * b.cos, ranges * b.sin
+            x, y = r * b.cos, r * b.sin
         else:
-            ok = np.isfinite(ranges)
-            x, y = ranges[ok] * b.cos[ok], ranges[ok] * b.sin[ok]
+            ok = np.isfinite(r)
+            x, y = r[ok] * b.cos[ok], r[ok] * b.sin[ok]
         reach = c.robot_radius + 0.02
         # returns the disc would sweep driving straight on
         ahead = np.flatnonzero((x > 0) & (np.abs(y) < reach))

@@ -118,17 +118,23 @@ def _reference_caps(f: WaypointFollower, scan: LaserScan, ranges: np.ndarray) ->
 @pytest.mark.parametrize("amin,ainc,n", [(-math.pi / 2 + math.pi / 720, math.pi / 360, 360),
                                          (-math.pi / 2, math.pi / 360, 360),   # a beam at exactly 0 rad
                                          (math.pi, -2 * math.pi / 90, 90)])    # reversed, all round
-def test_cached_beam_geometry_gives_the_same_caps(amin, ainc, n):
+def test_cached_beam_geometry_and_the_open_space_shortcut_give_the_same_caps(amin, ainc, n):
     f = WaypointFollower(PIDController(), FollowerConfig())
     rng = np.random.default_rng(4)
     with np.errstate(all="raise"):  # and no warning from an inf or NaN range
-        for _ in range(300):
-            r = rng.uniform(0.1, 6.0, n).astype(np.float32)
-            for value, share in ((np.inf, 0.2), (np.nan, 0.05), (-np.inf, 0.02), (-1.0, 0.02)):
+        for i in range(300):
+            near = (0.1, 0.3, 0.5, 0.8)[i % 4]  # from cluttered to open (the shortcut's case)
+            r = rng.uniform(near, 6.0, n).astype(np.float32)
+            for value, share in ((np.inf, 0.2), (np.nan, 0.05), (-np.inf, 0.02), (-1.0, 0.02 * (i % 2))):
                 r[rng.random(n) < share * rng.random()] = value
             s = LaserScan(stamp=0.0, seq=0, angle_min=amin, angle_max=amin + (n - 1) * ainc, angle_increment=ainc,
                           range_min=0.0, range_max=10.0, ranges=r)
-            assert (f._front_min(s, r), f._braking_speed(s, r)) == _reference_caps(f, s, r)
+            front, braking = _reference_caps(f, s, r)
+            assert (f._front_min(s, r), f._braking_speed(s, r)) == (front, braking)
+            for v in (-0.1, 0.0, 0.1, 0.3, 0.5, 0.9, math.inf, math.nan):
+                ref = 0.0 if front < f.cfg.safety_min else min(v, braking)
+                got = f._safety_cap(s, r, v)
+                assert got == ref or (math.isnan(got) and math.isnan(ref))
 
 
 def test_every_learned_controller_still_loads_and_acts():
