@@ -42,6 +42,8 @@ def nav_cmd(
     odom_noise: Annotated[str | None, typer.Option(help="VELOCITY_ERROR,DRIFT_DEG_S, e.g. 0.02,0.5: 2% velocity "
                                                         "error per step, 0.5 deg/s heading drift (off by "
                                                         "default)")] = None,
+    localize: Annotated[bool, typer.Option("--localize", help="with --odom-noise: the stack drives on the pose "
+                                           "localised on the world's map from the scans, not on the odometry")] = False,
     jobs: Annotated[int, typer.Option(help="worker processes (spawned, one thread each); 1 = this process")] = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default runs/bench_nav-<time>)")] = None,
     controller_weights: Annotated[str | None, typer.Option(
@@ -77,9 +79,11 @@ def nav_cmd(
     if not 1 <= jobs <= 64:
         fail(f"--jobs must be 1..64, got {jobs}")
     noise = None
+    if localize and odom_noise is None:
+        fail("--localize corrects the odometry's drift: give --odom-noise too (e.g. 0.02,0.5)")
     if odom_noise is not None:
         try:
-            noise = nav.OdomNoise.parse(odom_noise)
+            noise = dataclasses.replace(nav.OdomNoise.parse(odom_noise), localize=localize)
         except ValueError as e:
             fail(str(e))
     folder = Path(out) if out else Path("runs") / f"bench_nav-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -102,7 +106,8 @@ def nav_cmd(
               f"{len(method_list)} methods ({', '.join(x.name for x in method_list)}): "
               f"{suite.n_episodes * len(method_list)} episodes; lidar noise {nav.LIDAR_NOISE_STD} m, "
               f"{nav.LIDAR_DROPOUT:.0%} dropouts; odometry noise "
-              + (f"{noise.velocity_error:g} velocity error, {noise.drift_deg_s:g} deg/s drift" if noise else "off")
+              + (f"{noise.velocity_error:g} velocity error, {noise.drift_deg_s:g} deg/s drift"
+                 + (", localised on the map" if noise.localize else "") if noise else "off")
               + f"; {jobs} job{'s' if jobs > 1 else ''}")
     records = _run(suite, method_list, noise, jobs, err)
     wall = time.perf_counter() - t0
@@ -113,7 +118,8 @@ def nav_cmd(
                       "controller_weights": controller_weights, "worlds_per_cell": k, "episodes_per_world": m, "jobs": jobs,
                       "lidar_noise": {"sigma": nav.LIDAR_NOISE_STD, "dropout": nav.LIDAR_DROPOUT},
                       "odom_noise": None if noise is None else {"velocity_error": noise.velocity_error,
-                                                                "drift_deg_s": noise.drift_deg_s},
+                                                                "drift_deg_s": noise.drift_deg_s,
+                                                                "localize": noise.localize},
                       "suite_sha256": nav.fingerprint(suite), "seed_base": nav.SEED_BASE, "benchmark_seed_min": nav.procgen.BENCHMARK_SEED_MIN,
                       "min_goal_distance": nav.MIN_GOAL_DISTANCE, "ground_truth_tol": nav.GROUND_TRUTH_TOL},
            "episodes_per_method": suite.n_episodes, "wall_s": round(wall, 1),
@@ -287,7 +293,8 @@ def _plot(agg, suite, methods, path: Path, noise) -> Path:
         axes[0][1].set_title("warehouse: success per aisle width")
     n = suite.n_episodes
     fig.suptitle(f"agv bench nav: {n} episodes per method, lidar noise 0.01 m / 1% dropouts"
-                 + (f", odometry noise {noise.velocity_error:g} / {noise.drift_deg_s:g} deg/s" if noise else ""),
+                 + (f", odometry noise {noise.velocity_error:g} / {noise.drift_deg_s:g} deg/s"
+                    + (", localised" if noise.localize else "") if noise else ""),
                  fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

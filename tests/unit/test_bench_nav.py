@@ -172,6 +172,7 @@ def test_a_bad_method_is_one_line_rc_2():
     (["--methods", "astar+pid,astar+pid"], ["given twice"]),
     (["--families", "garage"], ["unknown family 'garage'"]),
     (["--odom-noise", "2%"], ["--odom-noise"]),
+    (["--localize"], ["--localize", "--odom-noise"]),
     (["--worlds-per-cell", "0"], ["--worlds-per-cell"]),
     (["--controller-weights", "/nonexistent.safetensors"], ["--controller-weights", "no such file"]),
     (["--methods", "astar+oddpg", "--controller-weights", "services/local_controller/weights/dqn.safetensors"],
@@ -195,8 +196,20 @@ def test_a_worker_payload_runs_the_same_task():
     suite = nav.build_suite(["office"], worlds_per_cell=1, episodes_per_world=1)
     t = suite.tasks[0]
     d = json.loads(nav.payload(t, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5)))
-    assert nav.Task.from_json(d["task"]) == t and d["method"] == "astar+pid" and d["odom_noise"] == [0.02, 0.5]
+    assert nav.Task.from_json(d["task"]) == t and d["method"] == "astar+pid" and d["odom_noise"] == [0.02, 0.5, False]
     assert d["controller_weights"] is None
+    d = json.loads(nav.payload(t, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5, localize=True)))
+    assert nav.OdomNoise(*d["odom_noise"]).localize
+
+
+def test_with_localize_the_stack_drives_on_the_localised_pose():
+    suite = nav.build_suite(["clutter"], worlds_per_cell=1, episodes_per_world=1)
+    task = suite.tasks[0]
+    stack = nav.make_stack(task.world, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5, localize=True))
+    try:
+        assert stack.localize and stack.core.odom_noise.enabled
+    finally:
+        stack.close()
 
 
 def test_controller_weights_reach_the_stack():

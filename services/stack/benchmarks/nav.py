@@ -329,6 +329,9 @@ class OdomNoise:
 
     velocity_error: float = 0.02
     drift_deg_s: float = 0.5
+    # the stack localises on the world's raster (services/mapper/amcl.py, from each episode's start)
+    # and drives on that estimate instead of the drifting odometry (NavStack's localize)
+    localize: bool = False
 
     def sim_config(self, cls):
         return cls(velocity_error=self.velocity_error, heading_drift=math.radians(self.drift_deg_s))
@@ -345,7 +348,8 @@ def make_stack(world: str, method: Method, odom_noise: OdomNoise | None = None):
     from services.sim.core import OdomNoiseConfig
     from services.stack.core import NavStack
 
-    stack = NavStack(world, method.planner, method.controller, controller_weights=method.controller_weights)
+    stack = NavStack(world, method.planner, method.controller, controller_weights=method.controller_weights,
+                     localize=bool(odom_noise and odom_noise.localize))
     core = stack.core
     # both are read by SimCore on every reset / scan / step (NavStack resets the sim per episode,
     # which seeds the lidar's and the odometry's streams from the episode's seed)
@@ -405,7 +409,7 @@ def work(payload: str) -> str:
 def payload(task: Task, method: Method, odom_noise: OdomNoise | None) -> str:
     return json.dumps({"task": task.to_json(), "method": method.name, "controller_weights": method.controller_weights,
                        "odom_noise": None if odom_noise is None else [odom_noise.velocity_error,
-                                                                      odom_noise.drift_deg_s]})
+                                                                      odom_noise.drift_deg_s, odom_noise.localize]})
 
 
 # ---------------------------------------------------------------------------- results
