@@ -4,7 +4,8 @@
    LaserScan, as `agv sim` does) and times until the Twist echoing the scan's seq arrives from a real
    `agv controller` process (with a path to drive, so the policy runs). Baseline in the same run: a
    raw zenoh ping-pong of the same payload sizes (scan bytes out, twist bytes back) with a bare
-   echo process. Target: p50 <= 2x raw.
+   echo process, timed in alternating blocks of 50 round trips with the controller's so that both see
+   the same load. Target: p50 <= 2x raw.
 2. Episode wall time: the same episodes in-process (NavStack) and distributed in lockstep
    (DistributedStack, real processes). Target: distributed <= 3x in-process.
 """
@@ -43,7 +44,7 @@ def raw_echo(endpoint: str, ns: str, reply_size: int, ready) -> None:
         pub.put(reply)
 
 
-def control_latency(n: int, algo: str) -> dict:
+def control_latency(n: int, algo: str, warmup: int = 100, block: int = 50) -> dict:
     import zenoh
 
     from common import codec
@@ -64,7 +65,7 @@ def control_latency(n: int, algo: str) -> dict:
     twist_bytes = len(codec.encode(m.Twist(0.0, 0.5, 0.1, 12345)))
     scan_bytes = len(codec.encode(scan(1, 0.0)))
 
-    # raw baseline
+    # raw baseline: a bare echo process
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
     echo = ctx.Process(target=raw_echo, args=(endpoint, ns, twist_bytes, ready), daemon=True)
@@ -74,16 +75,7 @@ def control_latency(n: int, algo: str) -> dict:
     rs = s.declare_subscriber(f"{ns}/raw/pong", zenoh.handlers.FifoChannel(64))
     while not rp.matching_status.matching:
         time.sleep(0.01)
-    time.sleep(0.3)
     payload = codec.encode(scan(1, 0.0))
-    raw = []
-    for i in range(n + 100):
-        t0 = time.perf_counter()
-        rp.put(payload)
-        rs.recv()
-        if i >= 100:
-            raw.append(time.perf_counter() - t0)
-    echo.kill()
 
     # the real controller
     env = dict(os.environ, AGV_ZENOH_RENDEZVOUS=endpoint)
@@ -109,26 +101,46 @@ def control_latency(n: int, algo: str) -> dict:
     time.sleep(0.5)
     path.put(m.Path(0.0, "bench", "bench", "ok", np.array([[0.0, 0.0], [100.0, 0.0]], np.float32)))
     time.sleep(0.3)
-    lat = []
-    for i in range(n + 100):
+
+    def raw_once() -> float:
+        t0 = time.perf_counter()
+        rp.put(payload)
+        rs.recv()
+        return time.perf_counter() - t0
+
+    def controller_once(i: int) -> float | None:
         t = 0.1 * (i + 1)
         # driving at 0.3 m/s along the path, so the follower stays "driving" and the policy runs
         odom.put(m.Odometry(t, 0.03 * i, 0.0, 0.0, 0.3, 0.0))
+        msg = scan(i + 1, t)
         want[0] = i + 1
         got.clear()
         t0 = time.perf_counter()
-        scans.put(scan(i + 1, t))
-        if not got.wait(2.0):
-            continue
-        if i >= 100:
-            lat.append(arrived[0] - t0)
+        scans.put(msg)  # the encode is timed, as the sim's is part of its latency
+        return arrived[0] - t0 if got.wait(2.0) else None
+
+    # in alternating blocks of `block` round trips each: a shared machine's load drifts over a run, and
+    # timed one after the other (all raw, then all controller) the two saw different loads (ratios
+    # 3.8 to 10 within minutes on a busy 2-core machine); back to back within a block as before, so
+    # neither starts while the other's trailing work still runs, except at a block's first trip
+    raw, lat = [], []
+    i = 0
+    while i < n + warmup:
+        k = min(block, n + warmup - i)
+        raws = [raw_once() for _ in range(k)]
+        ctrls = [controller_once(j) for j in range(i, i + k)]
+        if i >= warmup:
+            raw.extend(raws)
+            lat.extend(c for c in ctrls if c is not None)
+        i += k
+    echo.kill()
     ctrl.terminate()
     ctrl.wait(10)
     s.close()
     r, c = percentiles(raw), percentiles(lat)
     return {"scan_bytes": scan_bytes, "twist_bytes": twist_bytes, "controller": algo, "raw_zenoh": r,
             "scan_to_cmd_vel": c, "p50_ratio_to_raw": round(c["p50_us"] / r["p50_us"], 2), "target_ratio": 2.0,
-            "nonzero_answers": round(driving[0] / max(1, n + 100), 3)}
+            "nonzero_answers": round(driving[0] / max(1, n + warmup), 3)}
 
 
 def episode_walltime(episodes: int, planner: str, controller: str) -> dict:

@@ -49,6 +49,12 @@ def register(app: typer.Typer) -> None:
                               no_progress_s=no_progress_s)
         node = ControllerNode(ctrl, opts, keys, ControllerNodeConfig(scan_timeout=scan_timeout, follower=fcfg,
                                                                        lockstep=lockstep))
+        import gc
+
+        # torch, the weights and zenoh leave ~300k long-lived objects: frozen, the collector's older
+        # generations no longer walk them between scans (a full pass over them took ~0.1-0.4 s)
+        gc.collect()
+        gc.freeze()
         try:
             node.spin()
         finally:
