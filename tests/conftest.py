@@ -52,3 +52,25 @@ def child_env(rendezvous: str) -> dict[str, str]:
     env["AGV_ZENOH_RENDEZVOUS"] = rendezvous
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
+
+
+def run_side_by_side(cmds: dict, timeout: float = 180, env: dict | None = None) -> dict:
+    """Run each command (name -> argv) as its own process, all at once, and wait for every one:
+    {name: CompletedProcess}. For CLI checks that mostly start up or wait: side by side they take
+    about the time of the slowest instead of the sum."""
+    import subprocess
+
+    procs = {}
+    try:
+        for name, argv in cmds.items():
+            procs[name] = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        done = {}
+        for name, p in procs.items():
+            out, err = p.communicate(timeout=timeout)
+            done[name] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
+        return done
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()

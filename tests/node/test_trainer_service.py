@@ -20,7 +20,7 @@ from common.messages import EpisodeSummary, ExperienceBatch, PolicyWeights
 from common.transport import Publisher, QoS, Subscriber, ZenohOptions, open_session
 from services.trainer.node import TrainerNode
 from services.trainer.service import TrainerConfig, TrainerCore, check_out, env_spaces
-from tests.conftest import child_env
+from tests.conftest import child_env, run_side_by_side
 
 LOW, HIGH = np.array([0.0, -1.0], np.float32), np.array([0.5, 1.0], np.float32)
 SMALL = dict(algo="oddpg", batch_size=32, warmup=64, utd=0.5, publish_every=5, checkpoint_every=0.0,
@@ -212,39 +212,48 @@ def test_resume_refuses_what_is_not_its_checkpoint(tmp_path):
         small_core().resume(tmp_path)
 
 
-def _agv(*args: str, env=None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
-                          timeout=180, env=env)  # torch + pybullet start-up, on busy machines too
-
-
-@pytest.mark.parametrize("args, words", [
+BAD_ARGUMENTS = [
     (("trainer", "--algo", "sac"), "--algo"),
     (("trainer", "--utd", "0"), "--utd"),
     (("trainer", "--world", "nowhere"), "no such world"),
     (("actor", "--n", "0"), "--n"),
     (("actor", "--hidden", "32,x"), "--hidden"),
     (("actor", "--prefix", "a/b"), "actor name"),
-])
-def test_cli_bad_arguments_exit_2_with_one_line(args, words):
-    r = _agv(*args)
+]
+
+
+@pytest.fixture(scope="module")
+def bad_argument_runs() -> dict:
+    """Every bad command line's `agv` process, all started at once (each is mostly start-up)."""
+    return run_side_by_side({args: [sys.executable, "-m", "services.cli", *args] for args, _ in BAD_ARGUMENTS})
+
+
+@pytest.mark.parametrize("args, words", BAD_ARGUMENTS)
+def test_cli_bad_arguments_exit_2_with_one_line(bad_argument_runs, args, words):
+    r = bad_argument_runs[args]
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and words in lines[0], r.stderr
 
 
 def test_cli_bad_out_and_resume_exit_2(tmp_path, rendezvous, ns):
-    env = child_env(rendezvous)
     f = tmp_path / "file"
     f.write_text("x")
-    r = _agv("trainer", "--out", str(f), "--ns", ns, env=env)
-    assert r.returncode == 2 and "is a file" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "trainer.json").write_text("{}")
-    r = _agv("trainer", "--resume", "--out", str(broken), "--ns", ns, env=env)
+    other = tmp_path / "other"
+    small_core().checkpoint(other)  # complete, but for other networks: found out after loading
+    trainer = [sys.executable, "-m", "services.cli", "trainer", "--ns", ns]
+    runs = run_side_by_side({"file": trainer + ["--out", str(f)],
+                             "broken": trainer + ["--resume", "--out", str(broken)],
+                             "other": trainer + ["--resume", "--out", str(other), "--hidden", "64"]},
+                            env=child_env(rendezvous))
+    r = runs["file"]
+    assert r.returncode == 2 and "is a file" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = runs["broken"]
     assert r.returncode == 2 and "missing" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    small_core().checkpoint(broken)  # complete, but for other networks: found out after loading
-    r = _agv("trainer", "--resume", "--out", str(broken), "--ns", ns, "--hidden", "64", env=env)
+    r = runs["other"]
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(errors) == 1 and "does not load" in errors[0]
 
