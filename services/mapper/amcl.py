@@ -20,8 +20,8 @@ rest of AGV Nav already has; ROS's AMCL would need ROS.
 
 :class:`GlobalLocalizer` runs the filter until its cloud converges, then hands the estimate to the
 scan-to-map :class:`~services.mapper.core.Localizer` (the mapper's matcher against the fixed map),
-which tracks to about 2 cm. A tracker whose matches fail for ``lost_after`` scans in a row goes back
-to the filter, spread around its last estimate.
+which tracks to about 2 cm. A tracker whose matches fail, or whose scans reach through the map's walls
+(``max_through``), for ``lost_after`` scans in a row goes back to a uniform search.
 """
 
 from __future__ import annotations
@@ -57,9 +57,8 @@ class AmclConfig:
     converged_xy: float = 0.10        # m: std of the cloud's position at convergence
     converged_theta: float = math.radians(4.0)
     lost_after: int = 20              # failed or inconsistent scans in a row before the tracker gives up
-    inlier_dist: float = 0.15         # m: a beam's end point this close to a wall agrees with the map
-    min_inliers: float = 0.85         # share of returns that must agree while tracking (~1.0 on the right
-                                      # map with the sim's lidar noise; 0.6-0.8 on another place's map)
+    through_margin: float = 0.3       # m: a return this much beyond the map's range went through a wall
+    max_through: float = 0.15         # share of returns through walls that a right pose never shows
     alpha_slow: float = 0.001         # augmented MCL (AMCL's recovery_alpha_slow / _fast): random
     alpha_fast: float = 0.1           # particles join when the scans fit worse than they used to
 
@@ -249,20 +248,41 @@ class ParticleFilter:
             return 0.0
         return float(min(0.25, max(0.0, 1.0 - math.exp(self._w_fast - self._w_slow))))
 
-    def inliers(self, pose: tuple[float, float, float], ranges: np.ndarray, angles: np.ndarray,
-                range_min: float = 0.0) -> float:
-        """The share of a scan's returns that end within ``inlier_dist`` of a wall, seen from ``pose``."""
+    def expected_ranges(self, pose: tuple[float, float, float], angles: np.ndarray) -> np.ndarray:
+        """The range each beam would have on the map from ``pose`` (inf past range_max): sphere
+        tracing on the distance field (each step advances by the distance to the nearest wall, so a
+        beam needs a few dozen steps, all beams at once)."""
+        a = np.asarray(angles, np.float64) + pose[2]
+        c, s_ = np.cos(a), np.sin(a)
+        res = self.grid.resolution
+        h, w = self.field.dist.shape
+        t = np.zeros(len(a))
+        hit = np.zeros(len(a), bool)
+        for _ in range(64):
+            live = ~hit & (t < self.cfg.range_max)
+            if not live.any():
+                break
+            r, col = self.grid.world_to_cell(pose[0] + t * c, pose[1] + t * s_)
+            inside = (r >= 0) & (r < h) & (col >= 0) & (col < w)
+            d = np.full(len(a), np.inf)
+            d[inside] = self.field.dist[r[inside], col[inside]]
+            hit |= live & (d < 0.75 * res)
+            t = np.where(live & ~hit, t + np.maximum(d - 0.5 * res, 0.5 * res), t)
+        return np.where(hit, t, np.inf)
+
+    def through_walls(self, pose: tuple[float, float, float], ranges: np.ndarray, angles: np.ndarray,
+                      range_min: float = 0.0) -> float:
+        """The share of a scan's returns that reach further than the map allows from ``pose`` (by
+        more than ``through_margin``): beams through walls, which no mover explains. A return short
+        of the map's range is a thing in front of a wall (a mover, a pallet), not a wrong pose."""
         ranges = np.asarray(ranges, np.float64)
         ok = np.isfinite(ranges) & (ranges > range_min) & (ranges < self.cfg.range_max)
-        if not ok.any():
-            return 1.0
-        r, a = ranges[ok], np.asarray(angles, np.float64)[ok] + pose[2]
-        rr, cc = self.grid.world_to_cell(pose[0] + r * np.cos(a), pose[1] + r * np.sin(a))
-        h, w = self.field.dist.shape
-        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        near = np.zeros(len(r), bool)
-        near[inside] = self.field.dist[rr[inside], cc[inside]] <= self.cfg.inlier_dist
-        return float(near.mean())
+        idx = np.nonzero(ok)[0]
+        if len(idx) == 0:
+            return 0.0
+        idx = idx[np.linspace(0, len(idx) - 1, min(self.cfg.beams, len(idx))).astype(int)]
+        expect = self.expected_ranges(pose, np.asarray(angles, np.float64)[idx])
+        return float(np.mean(ranges[idx] > expect + self.cfg.through_margin))
 
     # ----------------------------------------------------------------- the estimate
 
@@ -310,8 +330,8 @@ class GlobalLocalizer:
                angles: np.ndarray, range_min: float = 0.0) -> Estimate:
         if self.tracker is not None:
             est = self.tracker.update(stamp, odom, ranges, angles, range_min)
-            agrees = est.matched and self.pf.inliers((est.x, est.y, est.theta), ranges, angles,
-                                                     range_min) >= self.cfg.min_inliers
+            agrees = est.matched and self.pf.through_walls((est.x, est.y, est.theta), ranges, angles,
+                                                           range_min) <= self.cfg.max_through
             self._fails = 0 if agrees else self._fails + 1
             if self._fails < self.cfg.lost_after:
                 return est
