@@ -54,6 +54,18 @@ def child_env(rendezvous: str) -> dict[str, str]:
     return env
 
 
+def wait(pred, timeout: float = 10.0, what: str = "it") -> None:
+    """Poll ``pred`` every 20 ms until it holds; AssertionError naming ``what`` after ``timeout`` s."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 def run_side_by_side(cmds: dict, timeout: float = 180, env: dict | None = None) -> dict:
     """Run each command (name -> argv) as its own process, all at once, and wait for every one:
     {name: CompletedProcess}. For CLI checks that mostly start up or wait: side by side they take

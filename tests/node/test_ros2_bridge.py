@@ -16,6 +16,7 @@ from common import rmw_zenoh as rz
 from common.transport import QoS, Subscriber, ZenohOptions, open_session
 from services.ros2 import core
 from services.ros2.node import Ros2Bridge
+from tests.conftest import wait
 
 
 def decoder(ros_type):
@@ -24,15 +25,6 @@ def decoder(ros_type):
 
 def encoder(ros_type):
     return serialize_dynamic(ros_type, core.msgdef(ros_type))[ros_type]
-
-
-def wait(pred, timeout=10.0, what="it"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture

@@ -4,8 +4,6 @@ client that subscribes after the map was sent still gets it."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -13,17 +11,9 @@ from common import codec
 from common import messages as m
 from common.transport import ZenohOptions, open_session
 from services.viewer.node import ViewerNode
+from tests.conftest import wait
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
-
-
-def wait(pred, timeout=10.0, what="it"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture
