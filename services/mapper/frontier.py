@@ -7,7 +7,8 @@ inflation, unknown blocked) within ``view_radius`` of the cluster that is the fe
 shortest path from the robot: the robot need not stand on the frontier to see past it, and a
 frontier in a gap narrower than the robot is still looked at from its mouth. Clusters under
 ``min_cells`` are noise; goals already tried without the frontier going away are left out (the
-caller keeps that list).
+caller keeps that list). Goals within ``avoid_margin`` of an ``avoid`` disc (the explorer passes the
+lanes movers were seen in) are left out too: a robot that stops there to look is in a mover's way.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class FrontierConfig:
     blacklist_radius: float = 0.4  # m: a goal within this of a failed one is not tried again
     min_distance: float = 0.3    # m: goals nearer than this to the robot are skipped (it has looked round)
     max_candidates: int = 40     # goal cells tried per cluster for a line of sight
+    avoid_margin: float = 0.35   # m a goal keeps from an avoid disc's edge (robot radius + the mover shield's margin)
 
 
 @dataclass(frozen=True)
@@ -50,8 +52,10 @@ def frontier_mask(data: np.ndarray) -> np.ndarray:
 
 
 def frontiers(grid: GridMap, robot_xy: tuple[float, float], cfg: FrontierConfig = FrontierConfig(),
-              blacklist: list[tuple[float, float]] | None = None, cost: CostMap | None = None) -> list[Frontier]:
-    """Reachable frontier clusters, nearest first."""
+              blacklist: list[tuple[float, float]] | None = None, cost: CostMap | None = None,
+              avoid: np.ndarray | None = None) -> list[Frontier]:
+    """Reachable frontier clusters, nearest first; ``avoid``: discs [k, 3] (x, y, radius) goals keep
+    ``avoid_margin`` from."""
     mask = frontier_mask(grid.data)
     if not mask.any():
         return []
@@ -68,6 +72,7 @@ def frontiers(grid: GridMap, robot_xy: tuple[float, float], cfg: FrontierConfig 
     objs = ndimage.find_objects(labels)
     out: list[Frontier] = []
     bl = np.asarray(blacklist or [], np.float64).reshape(-1, 2)
+    av = np.zeros((0, 3)) if avoid is None else np.asarray(avoid, np.float64).reshape(-1, 3)
     h, w = mask.shape
     for i, sl in enumerate(objs, start=1):
         if sl is None or sizes[i - 1] < cfg.min_cells:
@@ -91,6 +96,8 @@ def frontiers(grid: GridMap, robot_xy: tuple[float, float], cfg: FrontierConfig 
                 continue
             gx, gy = grid.cell_to_world(gr + r0, gc + c0)
             if len(bl) and np.min(np.hypot(bl[:, 0] - gx, bl[:, 1] - gy)) < cfg.blacklist_radius:
+                continue
+            if len(av) and np.min(np.hypot(av[:, 0] - gx, av[:, 1] - gy) - av[:, 2]) < cfg.avoid_margin:
                 continue
             tried += 1
             if tried > cfg.max_candidates:

@@ -51,6 +51,8 @@ class ExploreConfig:
     movers: bool = True             # False: the world's movers are left out (a static site)
     frontier: FrontierConfig = FrontierConfig()
     mapper: MapperConfig = MapperConfig()
+    mover_sense_range: float = 6.0  # m: returns tracked for movers (their returns stay out of the map)
+    mover_mask_margin: float = 0.15  # m beyond a tracked mover's radius whose returns stay out of the map
 
 
 @dataclass
@@ -81,7 +83,8 @@ class Explorer:
 
         from services.global_planner.core import GlobalPlannerCore, PlannerConfig, make_planner
         from services.local_controller.core import make_controller
-        from services.local_controller.follower import WaypointFollower
+        from services.local_controller.follower import FollowerConfig, WaypointFollower
+        from services.local_controller.movers import MoverConfig, MoverShield, MoverTracker
         from services.sim.core import LidarConfig, OdomNoiseConfig, SimCore, SimRunner
         from services.sim.world import load_world
 
@@ -95,7 +98,12 @@ class Explorer:
         self.sim = SimRunner(self.core)
         pcfg = PlannerConfig(margin=cfg.planner_margin)
         self.planner = GlobalPlannerCore(make_planner(cfg.planner, None, pcfg), pcfg)
-        self.follower = WaypointFollower(make_controller(cfg.controller, None))
+        # the explorer guards every command itself (driving, turning to look, standing at a goal),
+        # so the follower's own mover layer is off and the one tracker sees every scan
+        self.follower = WaypointFollower(make_controller(cfg.controller, None), FollowerConfig(dynamic_avoidance=False))
+        self.tracker = MoverTracker(MoverConfig(sense_range=cfg.mover_sense_range))
+        self.shield = MoverShield()
+        self.n_shielded = 0  # scans whose command the mover shield changed
         self.mapper = Mapper(cfg.mapper)
         # the world's own raster, on the mapper's lattice (whole multiples of the resolution from
         # the origin): a world whose bounds are not on it (gen: worlds) is rasterised over its
@@ -140,7 +148,12 @@ class Explorer:
         outcome = "time"
         while odom.stamp < cfg.max_time - 1e-9:
             now = odom.stamp
-            est = self.mapper.update(now, (odom.x, odom.y, odom.theta), np.asarray(scan.ranges, np.float64),
+            ranges = np.asarray(scan.ranges, np.float64)
+            # movers from the scan at the predicted pose (the match moves it by millimetres); their
+            # returns stay out of the map and out of the match: a mover is not part of the site
+            pred = self.mapper.pose_of((odom.x, odom.y, odom.theta))
+            movers = self.tracker.update(now, *pred, ranges, scan.angle_min, scan.angle_increment)
+            est = self.mapper.update(now, (odom.x, odom.y, odom.theta), self._static_ranges(ranges, pred, movers),
                                      angles, scan.range_min)
             tm = self.mapper.timing
             res.update_ms.append((tm.match + tm.integrate) * 1e3)
@@ -208,6 +221,7 @@ class Explorer:
                         self.planner.add_obstacles(step.replan.obstacles, now)
                         last_plan, force_plan = -math.inf, True  # plan again at once
                     v, w = step.twist.v, step.twist.w
+            v, w = self._guard((v, w), pose, movers, goal)
             odom2, scan2 = _latest(self.sim.lockstep({"r0": (v, w)}))
             odom, scan = odom2 or odom, scan2 or scan
             if self.core.state().collided:
@@ -222,6 +236,35 @@ class Explorer:
         if progress is not None:
             progress(res.sim_time, cfg.max_time, res.scores)
         return res
+
+    def _static_ranges(self, ranges: np.ndarray, pose, movers) -> np.ndarray:
+        """The scan with the returns of moving things dropped (inf: the beam says nothing): those of
+        a segment the tracker saw move, and those within reach of a tracked mover's disc."""
+        tr = self.tracker
+        if not len(tr.points) or not (tr.moving_mask.any() or movers):
+            return ranges
+        beam = np.flatnonzero(np.isfinite(ranges) & (ranges < tr.cfg.sense_range))  # tr.points' beams
+        drop = tr.moving_mask.copy()
+        for m in movers:
+            d = np.hypot(tr.points[:, 0] - m.center[0], tr.points[:, 1] - m.center[1])
+            drop |= d < m.radius + self.cfg.mover_mask_margin
+        if not drop.any():
+            return ranges
+        out = ranges.copy()
+        out[beam[drop]] = np.inf
+        return out
+
+    def _guard(self, cmd: tuple[float, float], pose: Odometry, movers, goal) -> tuple[float, float]:
+        """Every command, whatever the explorer is doing (driving, turning to look, standing at a
+        goal), through the mover shield: a robot standing in a mover's way is hit as surely as one
+        driving into it (the sim counts contact either way), so it drives out of the way instead."""
+        trail = self.tracker.trail()
+        if not movers and not len(trail):
+            return cmd
+        static = self.tracker.points[~self.tracker.moving_mask]
+        out = self.shield.filter(cmd, (pose.x, pose.y, pose.theta), (pose.v, pose.w), movers, static, trail, goal)
+        self.n_shielded += int(self.shield.last_override)
+        return out
 
     def _path_clear(self, grid: GridMap, pose: Odometry, now: float) -> bool:
         """The rest of the follower's path is still collision-free on the planner's cost map of
@@ -238,13 +281,20 @@ class Explorer:
     def _plan(self, grid: GridMap, pose: Odometry, goal, now: float, n: int) -> Path:
         from services.stack.core import path_message
 
-        self.planner.set_map(grid)
-        r = self.planner.plan((pose.x, pose.y), goal, now)
+        lanes = self.tracker.trail()
+        r = None
+        if len(lanes):  # round the lanes movers ran in where the site allows (crossing one is the shield's)
+            self.planner.set_map(grid.with_obstacles(lanes[:, :2], float(lanes[:, 2].max())))
+            r = self.planner.plan((pose.x, pose.y), goal, now)
+        if r is None or r.status == "no_path":
+            self.planner.set_map(grid)
+            r = self.planner.plan((pose.x, pose.y), goal, now)
         return path_message(f"explore-{n}", r.planner, r.status, r.points, now, r.stage)
 
     def _next_goal(self, grid: GridMap, pose: Odometry, blacklist, now: float, n: int):
         """The nearest reachable frontier that the planner can plan to, or None."""
-        for f in frontiers(grid, (pose.x, pose.y), self.cfg.frontier, blacklist)[:5]:
+        lanes = self.tracker.trail()  # where movers ran: no goal there (the robot stops at a goal)
+        for f in frontiers(grid, (pose.x, pose.y), self.cfg.frontier, blacklist, avoid=lanes)[:5]:
             path = self._plan(grid, pose, f.goal, now, n + 1)
             if path.status != "no_path":
                 self.follower.set_path(path)
