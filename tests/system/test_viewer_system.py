@@ -26,7 +26,7 @@ import pytest
 from common import messages as m
 from common.transport import Publisher, QoS, ZenohOptions, open_session
 from services.viewer import core
-from tests.conftest import child_env, free_port
+from tests.conftest import child_env, free_port, run_side_by_side
 from tests.foxglove_decode import decoder
 
 websockets_sync = pytest.importorskip("websockets.sync.client")
@@ -161,10 +161,12 @@ def test_a_foxglove_client_decodes_every_channel_of_a_lockstep_stack(rendezvous,
 
 
 def test_view_bad_arguments_are_one_line_and_exit_2(tmp_path):
-    for args in (["view", "--robots", "r0,,r1"], ["view", "--robots", "r0,r0"], ["view", "--port", "70000"],
-                 ["view", "--layout-out", str(tmp_path / "no" / "such" / "dir.json")],
-                 ["up", "--view", "--view-port", "0"]):
-        res = subprocess.run(AGV + args, capture_output=True, text=True, timeout=60)
+    cases = (["view", "--robots", "r0,,r1"], ["view", "--robots", "r0,r0"], ["view", "--port", "70000"],
+             ["view", "--layout-out", str(tmp_path / "no" / "such" / "dir.json")],
+             ["up", "--view", "--view-port", "0"])
+    runs = run_side_by_side({i: AGV + args for i, args in enumerate(cases)}, timeout=60)
+    for i, args in enumerate(cases):
+        res = runs[i]
         assert res.returncode == 2, (args, res.stderr)
         assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("error:"), (args, res.stderr)
 
@@ -186,9 +188,10 @@ def test_a_taken_port_is_one_line_and_exit_2(rendezvous):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        res = subprocess.run(AGV + ["view", "--port", str(port)], env=child_env(rendezvous), capture_output=True,
-                             text=True, timeout=60)
+        runs = run_side_by_side({"view": AGV + ["view", "--port", str(port)],
+                                 "up": AGV + ["up", "--view", "--view-port", str(port)]},
+                                timeout=60, env=child_env(rendezvous))
+        res = runs["view"]
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
-        res = subprocess.run(AGV + ["up", "--view", "--view-port", str(port)], env=child_env(rendezvous),
-                             capture_output=True, text=True, timeout=60)
+        res = runs["up"]
         assert res.returncode == 2 and "--view-port" in res.stderr, res.stderr
