@@ -1,7 +1,10 @@
 """Controller benchmarks (JSON on stdout, nothing else):
 
 - per-decision latency of the controller core: state build (bin + stack + eq. (1)-(2)) + actor
-  forward, for plain DDPG and for ODDPG (+ PID + the Q-filter's critic forward), p50/p90/p99 in ms;
+  forward, for plain DDPG and for ODDPG (+ PID + the Q-filter's critic forward), p50/p90/p99 in ms.
+  The forwards are the controllers' run-time numpy ones (services/local_controller/npmlp.py); with
+  torch they were p50 0.16-0.17 ms (ddpg_actor) and 0.37-0.41 ms (oddpg_qfilter) on a loaded 2-core
+  machine, 0.031 and 0.078 ms with numpy in the same minutes;
 - DDPG updates/s at batch 256 through the project's code (ReplayBuffer.sample + DDPG.update) next to
   a bare torch loop with the same networks and optimisers in the same run.
 

@@ -26,6 +26,24 @@ driving at 0.3 m/s along a straight path, so the follower stays "driving" and th
       status_put                      NavStatus, when due
 
     python bench/controller_path.py [--n 2000] [--algo oddpg] [--scan ring|random] [--clock wall|cpu]
+
+Figures (issue 15, us per scan, p50 of 2000 scans, oddpg, ring; median of 3 rounds alternating the
+two trees on this 2-core machine at load 7-10, so absolute values are ~1.5x a quiet machine's):
+
+    stage          before (4bfad5e)   after
+    decode               27              12   (codec: another change, f6ae8a4)
+    check_scan           17              12
+    push_scan            29              17   bin_scan: fmin, np.add.reduce, no copy
+    movers               44              17   no trigonometry with nothing in reach
+    obs_build            10               7
+    pid                  28               5   scalar clips without numpy
+    actor               184              19   numpy forward (npmlp.py) instead of torch
+    critic              182              44   numpy, the Q-filter's two rows built in place
+    act (all)           477              76
+    safety_cap           84               6   cached cos/sin, open-space bound skips the braking cap
+    step                736             159
+    cmd_put              21              11   encode + zenoh put (no peer here)
+    total               842             212
 """
 
 from __future__ import annotations
