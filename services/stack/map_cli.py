@@ -86,7 +86,8 @@ def register(app: typer.Typer) -> None:
         except OSError as e:
             fail(f"cannot write the map: {e}")
         figures = {
-            "world": world, "outcome": res.outcome, "collided_with": res.collided_with, "iou": round(res.scores.iou, 4),
+            "world": world, "outcome": res.outcome, "collided_with": res.collided_with,
+            "collision_speed": round(res.collision_speed, 3), "shield_overrides": res.shielded, "iou": round(res.scores.iou, 4),
             "iou_all_cells": round(res.scores.iou_all, 4), "explored": round(res.scores.explored, 4),
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),

@@ -65,6 +65,8 @@ class ExploreResult:
     truth: GridMap
     start: tuple[float, float]
     collided_with: str = ""         # the sim's "static", "mover[i]" on a collision
+    collision_speed: float = 0.0    # m/s: the robot's true speed the step before (0: hit standing)
+    shielded: int = 0               # scans whose command the mover shield changed
     poses: list[tuple[float, float, float]] = field(default_factory=list)   # the mapper's
     truth_poses: list[tuple[float, float, float]] = field(default_factory=list)
     goals: list[tuple[float, float]] = field(default_factory=list)
@@ -226,9 +228,11 @@ class Explorer:
             odom, scan = odom2 or odom, scan2 or scan
             if self.core.state().collided:
                 outcome = "collision"
+                res.collision_speed = abs(gt.v)
                 break
         res.outcome = outcome
         res.collided_with = self.core.state().collided_with
+        res.shielded = self.n_shielded
         res.sim_time = float(odom.stamp)
         res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
         res.scores = self.scores()

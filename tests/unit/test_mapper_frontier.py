@@ -73,3 +73,16 @@ def test_scores_of_a_perfect_and_a_shifted_map():
     half = room()
     half[:, 30:] = UNKNOWN
     assert 0.45 < score_map(GridMap(half, 0.05, (0.0, 0.0)), truth, (1.0, 1.0)).explored < 0.55
+
+
+def test_goals_keep_off_the_avoid_discs():
+    d = room()
+    d[5:15, 45:55] = UNKNOWN
+    g = GridMap(d, 0.05, (0.0, 0.0))
+    cfg = FrontierConfig(margin=0.0)
+    f0 = frontiers(g, (0.5, 0.5), cfg)[0]
+    # a mover's lane through that goal: the cluster's goal moves off the lane by the margin
+    lane = np.array([[f0.goal[0], y, 0.2] for y in np.arange(0.2, 1.8, 0.1)])
+    fs = frontiers(g, (0.5, 0.5), cfg, avoid=lane)
+    assert len(fs) == 1 and abs(fs[0].centroid[0] - f0.centroid[0]) < 1e-9
+    assert np.min(np.hypot(lane[:, 0] - fs[0].goal[0], lane[:, 1] - fs[0].goal[1]) - lane[:, 2]) >= cfg.avoid_margin
