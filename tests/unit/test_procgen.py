@@ -109,27 +109,49 @@ def test_mixed_is_a_family_chosen_by_the_seed():
 # ---------------------------------------------------------------------------- validity
 
 
+def _check_world(i: int) -> None:
+    """The i-th of the 1,000 pairs: start clear of every shape, goals drawn by valid_goals reachable
+    by the robot, movers away from the start and on free space."""
+    families = pg.FAMILIES
+    family = families[i % len(families)]
+    seed = int(i * 7919 % 10_000) if i % 10 else pg.BENCHMARK_SEED_MIN + i
+    g = pg.generate_info(family, seed, movers=i % 5)
+    w = g.world
+    sx, sy, _ = w.start
+    assert exact_clearance(w, sx, sy) >= pg.START_CLEARANCE - 1e-9, g.name
+    assert g.reachable >= pg.MIN_REACHABLE, g.name
+    mask, xs, ys = reachable_from_start(w)
+    goals = pg.valid_goals(w, 4, np.random.default_rng(i))
+    assert on_lattice(mask, xs, ys, goals).all(), (g.name, goals[~on_lattice(mask, xs, ys, goals)])
+    for m in w.movers:  # movers never come near the start, and run through free space
+        path = np.asarray(m.waypoints)
+        assert np.hypot(*(path - [sx, sy]).T).min() >= ROBOT_RADIUS + m.shape.radius, g.name
+        assert all(exact_clearance(w, x, y) >= m.shape.radius for x, y in m.waypoints), g.name
+
+
+def _failed_worlds(indices: list[int]) -> list[str]:
+    """_check_world on each index: what failed, one line each (a worker's answer, so no raise)."""
+    failed = []
+    for i in indices:
+        try:
+            _check_world(i)
+        except AssertionError as e:
+            failed.append(f"pair {i}: {e}")
+    return failed
+
+
 def test_every_world_is_valid_over_1000_seeds():
     """Start clear of every shape, and goals drawn by valid_goals reachable by the robot, over
     1,000 (family, seed) pairs: the four families and mixed, with 0-4 movers, seeds spread from 0
-    up into the benchmark range."""
-    rng = np.random.default_rng(0)
-    families = pg.FAMILIES
-    for i in range(1000):
-        family = families[i % len(families)]
-        seed = int(i * 7919 % 10_000) if i % 10 else pg.BENCHMARK_SEED_MIN + i
-        g = pg.generate_info(family, seed, movers=i % 5)
-        w = g.world
-        sx, sy, _ = w.start
-        assert exact_clearance(w, sx, sy) >= pg.START_CLEARANCE - 1e-9, g.name
-        assert g.reachable >= pg.MIN_REACHABLE, g.name
-        mask, xs, ys = reachable_from_start(w)
-        goals = pg.valid_goals(w, 4, rng)
-        assert on_lattice(mask, xs, ys, goals).all(), (g.name, goals[~on_lattice(mask, xs, ys, goals)])
-        for m in w.movers:  # movers never come near the start, and run through free space
-            path = np.asarray(m.waypoints)
-            assert np.hypot(*(path - [sx, sy]).T).min() >= ROBOT_RADIUS + m.shape.radius, g.name
-            assert all(exact_clearance(w, x, y) >= m.shape.radius for x, y in m.waypoints), g.name
+    up into the benchmark range. Half the pairs are checked in a spawned process while this one
+    checks the other half (each pair on its own, so the split changes nothing but the wall time)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        theirs = pool.submit(_failed_worlds, list(range(1, 1000, 2)))
+        failed = _failed_worlds(list(range(0, 1000, 2))) + theirs.result(timeout=600)
+    assert not failed, failed[:10]
 
 
 def test_valid_goals_and_starts_are_deterministic_and_keep_their_distance():
