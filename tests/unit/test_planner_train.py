@@ -27,14 +27,16 @@ from services.trainer.global_train import (
     world_grid,
 )
 
-# A short SAC run (6000 points; about a minute of CPU) against the policy alone on map8x4: one
+# A short SAC run (3000 points; about half a minute of CPU) against the policy alone on map8x4: one
 # deterministic rollout, no line-of-sight skip, no retries, no shortcut, no fallback, 60 targets
-# from the start (28 of them in its line of sight). Measured for seeds 0 / 1 / 2: trained, 0.82 /
-# 0.42 / 0.40 of all targets and 1.00 / 0.89 / 0.86 of the visible ones; untrained (random
-# weights), 0.10 / 0.13 / 0.08 and 0.21 / 0.29 / 0.18 (targets within a step or two). The bars sit
-# between, for every seed. The hidden targets are left out of the bar: after 6000 points only
-# seed 0 reaches them (0.66; seeds 1 and 2: 0.00), the 60 000-point runs of the model card do.
-SHORT_STEPS = 6000
+# from the start (28 of them in its line of sight). Measured for seeds 0 / 1 / 2: trained 3000
+# points, 0.77 / 0.45 / 0.47 of all targets and 1.00 / 0.96 / 1.00 of the visible ones (4000 points:
+# 0.43 / 0.42 / 0.53 and 0.93 / 0.89 / 1.00; 6000: 0.82 / 0.42 / 0.40 and 1.00 / 0.89 / 0.86: the
+# checkpoint selection keeps the best of every 1000 points); untrained (random weights), 0.10 / 0.13 /
+# 0.08 and 0.21 / 0.29 / 0.18 (targets within a step or two). The bars sit between, for every seed.
+# The hidden targets are left out of the bar: a short run seldom reaches them, the 60 000-point runs
+# of the model card do. The run's own final evaluation is not what is judged here: one target.
+SHORT_STEPS = 3000
 BAR_ALL, BAR_VISIBLE = 0.3, 0.7
 
 
@@ -84,7 +86,7 @@ def _policy_alone_success(policy, n: int = 60) -> tuple[float, float]:
 
 def test_a_short_sac_run_learns_to_plan_by_itself(tmp_path):
     out = tmp_path / "sac"
-    train("sac", steps=SHORT_STEPS, seed=0, out=out, progress=False, eval_worlds=(), eval_targets=10, warmup=400,
+    train("sac", steps=SHORT_STEPS, seed=0, out=out, progress=False, eval_worlds=(), eval_targets=1, warmup=400,
           log_every=1000, select_every=1000, select_targets=30)
     trained = _policy_alone_success(make_planner("sac-policy", str(out / "sac.safetensors")).policy)
     # the same measurement of an untrained policy (random weights) misses both bars
