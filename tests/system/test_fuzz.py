@@ -10,7 +10,7 @@ RSS climbs with the reconnects; a goal sent afterwards is reached. The full-size
 
 from __future__ import annotations
 
-from bench.fuzz import FuzzConfig, run
+from bench.fuzz import FuzzConfig, StackConfig, run
 
 # latest-wins sensor streams (a ring of one, DESIGN.md section 3): a burst is mostly replaced before
 # the reader gets to it, uncounted, so only "some were counted and none acted on" can be asserted
@@ -19,8 +19,10 @@ SENSOR_KEYS = {"odom", "laser_scan"}
 
 def test_malformed_and_hostile_traffic_is_counted_and_dropped_and_a_goal_is_still_reached():
     # the attacker reconnects every 1,000 payloads (zenoh's shared memory, were it on, would add 16 MB a time)
-    r = run(FuzzConfig(malformed=500, hostile=100, big=1, rss_every=1000, reconnect_every=1000, baseline_goal=None),
-            quiet=True)
+    # counters every 0.5 s (bench/fuzz.py's default is 1 s): each of its three settles waits for two
+    # more reports of every service and no rise between them, so at half the period in half the time
+    r = run(FuzzConfig(malformed=500, hostile=100, big=1, rss_every=1000, reconnect_every=1000, baseline_goal=None,
+                       stack=StackConfig(stats_period=0.5)), quiet=True)
     s = r["summary"]
     assert s["malformed_sent"] == 500 * 8 and s["hostile_sent"] == 100 * 8
     assert (s["crashes"], s["restarts"], s["loop_errors"]) == (0, 0, 0), r["supervisor_events"]
