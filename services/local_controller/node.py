@@ -6,7 +6,7 @@ A thin adapter around :class:`follower.WaypointFollower`:
   can run in lockstep; a scan re-announced with the same seq gets the same answer again (no second
   controller step);
 - the Odometry used for a scan is the newest one not older than the scan (waited for briefly, since
-  the two arrive on different subscribers);
+  the two arrive on different keys); it is pulled by the scan's own thread (:class:`LatestOdometry`);
 - no scan for ``scan_timeout`` (0.5 s) -> a zero command (seq -1), repeated while the silence lasts;
 - waypoints (Path) replace the current path; NavStatus and Replan are published as the core emits them.
 
@@ -21,8 +21,12 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
+import zenoh
+
+from common import codec
 from common.bounds import check_odometry, check_path, check_replan, check_scan, default_area
 from common.keys import Keys
 from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
@@ -30,6 +34,48 @@ from common.node import Node
 from common.transport import QoS, ZenohOptions
 from services.local_controller.core import Controller
 from services.local_controller.follower import FollowerConfig, WaypointFollower
+
+
+class LatestOdometry:
+    """The odometry stream, pulled by whoever needs the newest pose (the scan handler, the watchdog).
+
+    Odometry and its scan arrive together; with a subscriber worker of its own, a second Python
+    thread woke on every scan and held the GIL for the decode while the scan waited, and on a busy
+    machine that thread was often descheduled holding it: scan -> cmd_vel p50 went from 0.7-1.2 ms
+    to 3.8-4.0 ms (the same minutes, load ~10 on 2 cores) with the odometry sent on every scan
+    rather than once. Zenoh keeps the newest sample in a ring of one (latest wins, as the transport's
+    SENSOR subscribers do) and its threads never take the GIL; the caller decodes and checks it, with
+    the node's counters as Node.subscribe's check would count them."""
+
+    def __init__(self, node: Node, key: str, check: Callable[[Odometry], None]) -> None:
+        self._node, self._key, self._check = node, key, check
+        self._lock = threading.Lock()
+        self._sub = node.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+
+    def poll(self) -> Odometry | None:
+        """The odometry that arrived since the last poll (None if none, or it was rejected)."""
+        with self._lock:
+            try:
+                sample = self._sub.handler.try_recv()
+            except zenoh.ZError:  # undeclared: closing
+                return None
+            if sample is None:
+                return None
+            stats = self._node.stats
+            stats.received(self._key)
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), Odometry)
+                self._check(msg)
+            except codec.DecodeError as e:  # BoundsError is one: counted with the decode errors, dropped
+                stats.rejected(self._key, e)
+                return None
+            return msg
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # the session is closed already
+            pass
 
 
 @dataclass(frozen=True)
@@ -53,7 +99,6 @@ class ControllerNode:
         self.log = self.node.log
         self._lock = threading.RLock()
         self._path_stamp = -1.0
-        self._odom_cond = threading.Condition()
         self._odom: Odometry | None = None
         self._last_scan_wall = time.monotonic()
         self._last_seq: int | None = None
@@ -65,7 +110,7 @@ class ControllerNode:
         self.status = self.node.publisher(keys.nav_status, NavStatus, QoS.COMMAND)
         self.replan = self.node.publisher(keys.replan, Replan, QoS.COMMAND)
         area = default_area()  # no map here: the +-1e4 m square
-        self.node.subscribe(keys.odom, Odometry, self._on_odom, QoS.SENSOR, check=lambda m: check_odometry(m, area))
+        self._odom_in = LatestOdometry(self.node, keys.odom, lambda m: check_odometry(m, area))
         self._held: LaserScan | None = None
         self._held_since = time.monotonic()
         # the latest plan is latched: a restarted controller fetches it and resumes the goal
@@ -76,9 +121,13 @@ class ControllerNode:
 
     # ---- handlers (subscriber worker threads, never zenoh's) ---------------------------------
     def _on_odom(self, msg: Odometry, key: str) -> None:
-        with self._odom_cond:
+        self._odom = msg  # in-process callers (bench/controller_path.py) hand odometry in directly
+
+    def _newest_odom(self) -> Odometry | None:
+        msg = self._odom_in.poll()
+        if msg is not None:
             self._odom = msg
-            self._odom_cond.notify_all()
+        return self._odom
 
     def _on_path(self, msg: Path, key: str) -> None:
         with self._lock:
@@ -109,13 +158,11 @@ class ControllerNode:
                 return abs(o.stamp - scan.stamp) > 1e-6
             return o.stamp < scan.stamp - 1e-6
 
-        with self._odom_cond:
-            while stale(self._odom):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._odom_cond.wait(left)
-            return self._odom
+        odom = self._newest_odom()
+        while stale(odom) and time.monotonic() < deadline:
+            time.sleep(0.0002)  # sent with the scan, it is rarely late: a short poll, no second thread
+            odom = self._newest_odom()
+        return odom
 
     def _on_scan(self, scan: LaserScan, key: str) -> None:
         # one scan at a time: a held scan may be answered from the path subscriber's thread
@@ -162,7 +209,7 @@ class ControllerNode:
 
     def _publish_status(self, scan: LaserScan) -> None:
         """While holding in lockstep, NavStatus still goes out (once per state change)."""
-        odom = self._odom
+        odom = self._newest_odom()
         if odom is None:
             return
         with self._lock:
@@ -183,6 +230,7 @@ class ControllerNode:
         self.cmd.put(Twist(stamp=held.stamp, v=0.0, w=0.0, seq=held.seq))
 
     def _watchdog(self) -> None:
+        self._newest_odom()  # between scans too: odometry is counted (and rejected) as it comes
         if self.cfg.lockstep:
             self._release_stale_hold()
         if time.monotonic() - self._last_scan_wall > self.cfg.scan_timeout:
@@ -196,4 +244,5 @@ class ControllerNode:
         self.node.spin(self._watchdog, period=0.1)
 
     def close(self) -> None:
+        self._odom_in.close()
         self.node.close()
