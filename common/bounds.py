@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.codec import MAX_ARRAY_ELEMENTS, DecodeError
-from common.messages import Goal, LaserScan, OccupancyGrid, Odometry, Path, Replan, Twist
+from common.messages import Goal, LaserScan, OccupancyGrid, Odometry, Path, PoseEstimate, Replan, Twist
 
 
 class BoundsError(DecodeError):
@@ -133,6 +133,18 @@ def check_odometry(msg: Odometry, area: Area, b: Bounds = BOUNDS) -> None:
     if not abs(msg.theta) <= b.max_heading:
         raise BoundsError(f"Odometry heading {msg.theta:.6g} rad is beyond +-{b.max_heading:g} rad")
     _check_velocity("Odometry", msg.v, msg.w, b)
+
+
+def check_pose_estimate(msg: PoseEstimate, area: Area, b: Bounds = BOUNDS) -> None:
+    """A localiser's pose: sane stamp, inside the area, a bounded heading, a covariance with finite
+    entries and no negative variance (a consumer compares its variance with a bound)."""
+    _check_stamp("PoseEstimate", msg.stamp, b)
+    _check_xy("PoseEstimate", msg.x, msg.y, area)
+    if not abs(msg.theta) <= b.max_heading:
+        raise BoundsError(f"PoseEstimate heading {msg.theta:.6g} rad is beyond +-{b.max_heading:g} rad")
+    cov = np.asarray(msg.cov, np.float64)
+    if not (np.isfinite(cov).all() and (np.diag(cov) >= 0).all()):
+        raise BoundsError("PoseEstimate covariance must be finite with non-negative variances")
 
 
 def check_twist(msg: Twist, b: Bounds = BOUNDS) -> None:

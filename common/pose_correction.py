@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 from common.messages import Odometry, PoseEstimate
 
 Pose = tuple[float, float, float]
+POSE_SOURCES = ("odom", "pose")  # what a planner or controller drives on: --pose-source
 
 
 def compose(a: Pose, b: Pose) -> Pose:

@@ -239,3 +239,17 @@ def odom_noise_option(text: str) -> tuple[float, float]:
         return parse_odom_noise(text)
     except ValueError as e:
         fail(str(e))
+
+
+PoseSourceOpt = Annotated[str, typer.Option(
+    "--pose-source", help="odom: the odometry's pose; pose: a localiser's {ns}/{robot}/pose (agv localize, "
+                          "agv mapper), carried forward along the odometry")]
+
+
+def pose_source_option(value: str) -> str:
+    """--pose-source checked: one line and exit 2 for anything but odom or pose."""
+    from common.pose_correction import POSE_SOURCES
+
+    if value not in POSE_SOURCES:
+        fail(f"--pose-source must be {' or '.join(POSE_SOURCES)}, not {value!r}")
+    return value

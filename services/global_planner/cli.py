@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import ZenohArgs, fail, zenoh_block
+from services.cliutil import PoseSourceOpt, ZenohArgs, fail, pose_source_option, zenoh_block
 
 AlgoOpt = Annotated[str, typer.Option("--algo", help="planner name from the registry (services/global_planner/core.py "
                                                     "REGISTRY: sac, sac-policy, descent, sac-paper, astar, ...; "
@@ -54,9 +54,11 @@ def register(app: typer.Typer) -> None:
         obstacle_radius: Annotated[float, typer.Option(help="metres blocked around each reported point")] = 0.15,
         robot_radius: Annotated[float, typer.Option()] = 0.2,
         margin: Annotated[float, typer.Option(help="inflation beyond the robot radius")] = 0.15,
+        pose_source: PoseSourceOpt = "odom",
         zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """Global planner service: map + goal + odom + replan in, waypoints + nav_status out."""
+        pose_source_option(pose_source)
         from services.global_planner.core import GlobalPlannerCore
         from services.global_planner.node import PlannerNode
 
@@ -66,7 +68,7 @@ def register(app: typer.Typer) -> None:
         core = GlobalPlannerCore(make_or_fail(algo, weights, cfg), cfg)
         opts, keys = zenoh.options(), zenoh.keys()
         try:
-            node = PlannerNode(core, opts, keys)
+            node = PlannerNode(core, opts, keys, pose_source=pose_source)
         except Exception as e:  # zenoh could not open (port in use, bad config)
             fail(f"cannot start the planner: {e}")
         try:

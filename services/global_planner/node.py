@@ -39,14 +39,16 @@ from common.bounds import (
     check_goal,
     check_grid,
     check_odometry,
+    check_pose_estimate,
     check_replan,
     default_area,
     pose_blocked,
 )
 from common.grid import GridMap
 from common.keys import Keys
-from common.messages import Goal, NavStatus, OccupancyGrid, Odometry, Path, Replan
+from common.messages import Goal, NavStatus, OccupancyGrid, Odometry, Path, PoseEstimate, Replan
 from common.node import Node
+from common.pose_correction import POSE_SOURCES, PoseCorrection
 from common.transport import QoS, ZenohOptions
 from services.global_planner.core import GlobalPlannerCore, PlanResult
 
@@ -69,7 +71,9 @@ def _same_map(a: OccupancyGrid, b: OccupancyGrid) -> bool:
 
 class PlannerNode:
     def __init__(self, core: GlobalPlannerCore, opts: ZenohOptions = ZenohOptions(), keys: Keys = Keys(),
-                 node_id: str | None = None) -> None:
+                 node_id: str | None = None, pose_source: str = "odom") -> None:
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"--pose-source must be {' or '.join(POSE_SOURCES)}, not {pose_source!r}")
         self.core = core
         self.keys = keys
         self.node = Node("global_planner", opts, keys, node_id)
@@ -94,6 +98,11 @@ class PlannerNode:
         self.status_pub = self.node.publisher(keys.nav_status, NavStatus)
         self.node.subscribe(keys.map, OccupancyGrid, self._on_map, fetch_latest=True, check=check_grid,
                             with_source=True)
+        # on a localiser's pose (agv up --localize): the odometry mapped through the newest estimate
+        self._correction = PoseCorrection() if pose_source == "pose" else None
+        if self._correction is not None:
+            self.node.subscribe(keys.pose, PoseEstimate, self._on_pose_estimate, qos=QoS.SENSOR,
+                                check=lambda m: check_pose_estimate(m, self._odom_area()))
         self.node.subscribe(keys.odom, Odometry, self._on_odom, qos=QoS.SENSOR,
                             check=lambda m: check_odometry(m, self._odom_area()))
         self.node.subscribe(keys.goal, Goal, self._on_goal, check=self._check_goal)
@@ -126,7 +135,14 @@ class PlannerNode:
         with self._lock:
             if self._pose is not None and msg.stamp < self._pose.stamp - 1e-6:
                 self._time_reset = True  # the sim was reset: reported obstacles belong to the old run
+            if self._correction is not None:
+                self._correction.on_odom(msg)
+                msg = self._correction.apply(msg)  # None until the first estimate: plans wait
             self._pose = msg
+
+    def _on_pose_estimate(self, msg: PoseEstimate, key: str) -> None:
+        with self._lock:
+            self._correction.on_pose(msg)  # type: ignore[union-attr]
 
     def _on_goal(self, msg: Goal, key: str) -> None:
         with self._lock:
