@@ -216,18 +216,41 @@ node.close()
 """
 
 
-@pytest.mark.parametrize("setting, lines", [(None, True), ("1", True), ("0", False)])
-def test_counter_lines_are_opt_in_under_agv_up(rendezvous, ns, setting, lines):
+@pytest.fixture(scope="module")
+def counting_node_runs() -> dict:
+    """COUNTING_NODE under each AGV_LOG_STATS setting, each on a rendezvous and namespace of its own,
+    all at once (each mostly waits out its 1.5 s)."""
     import os
+    import uuid
 
-    from tests.conftest import child_env
+    from tests.conftest import child_env, free_port
 
-    env = child_env(rendezvous)
-    env.pop("AGV_LOG_STATS", None)
-    if setting is not None:
-        env["AGV_LOG_STATS"] = setting
-    r = subprocess.run([sys.executable, "-c", COUNTING_NODE, rendezvous, ns], env=env, capture_output=True,
-                       text=True, timeout=60, cwd=os.getcwd())
+    procs = {}
+    try:
+        for setting in (None, "1", "0"):
+            rendezvous, ns = f"tcp/127.0.0.1:{free_port()}", "t" + uuid.uuid4().hex[:8]
+            env = child_env(rendezvous)
+            env.pop("AGV_LOG_STATS", None)
+            if setting is not None:
+                env["AGV_LOG_STATS"] = setting
+            procs[setting] = subprocess.Popen([sys.executable, "-c", COUNTING_NODE, rendezvous, ns], env=env,
+                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                              cwd=os.getcwd())
+        done = {}
+        for setting, p in procs.items():
+            out, err = p.communicate(timeout=60)
+            done[setting] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
+        return done
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.parametrize("setting, lines", [(None, True), ("1", True), ("0", False)])
+def test_counter_lines_are_opt_in_under_agv_up(counting_node_runs, setting, lines):
+    r = counting_node_runs[setting]
     assert r.returncode == 0, r.stderr
     assert ("received=" in r.stderr) == lines, r.stderr
 
