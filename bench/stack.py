@@ -5,7 +5,11 @@
    `agv controller` process (with a path to drive, so the policy runs). Baseline in the same run: a
    raw zenoh ping-pong of the same payload sizes (scan bytes out, twist bytes back) with a bare
    echo process, timed in alternating blocks of 50 round trips with the controller's so that both see
-   the same load. Target: p50 <= 2x raw.
+   the same load. Target: p50 <= 2x raw. Measured (issue 15, `--only latency`, n 1000, 3 runs each,
+   alternating with the tree before the work, 4bfad5e, on a 2-core machine at load 5-7): raw p50
+   156-179 us; scan_to_cmd_vel p50 498-669 us, ratio 3.2 / 3.6 / 4.2 (median 3.6), against
+   1082-3679 us, ratio 6.5 / 19.9 / 23.2 before. Short of 2x: the controller's own path is ~210 us
+   per scan in-process (bench/controller_path.py), more than a raw round trip.
 2. Episode wall time: the same episodes in-process (NavStack) and distributed in lockstep
    (DistributedStack, real processes). Target: distributed <= 3x in-process.
 """
