@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from services.cliutil import ZenohArgs, fail, zenoh_block
+from services.cliutil import PoseSourceOpt, ZenohArgs, fail, pose_source_option, zenoh_block
 from services.local_controller.core import CONTROLLERS
 
 
@@ -23,9 +23,11 @@ def register(app: typer.Typer) -> None:
         no_progress_s: Annotated[float, typer.Option(help="blocked after this long without progress (s)")] = 10.0,
         scan_timeout: Annotated[float, typer.Option(help="zero command after this long without a scan (s)")] = 0.5,
         lockstep: Annotated[bool, typer.Option("--lockstep", help="hold scans while there is no path (with agv sim --clock lockstep)")] = False,
+        pose_source: PoseSourceOpt = "odom",
         zenoh: ZenohArgs = ZenohArgs(),
     ) -> None:
         """Run the local controller: laser_scan + odom + waypoints -> cmd_vel, nav_status, replan."""
+        pose_source_option(pose_source)
         if algo not in CONTROLLERS:
             fail(f"--algo must be one of {', '.join(CONTROLLERS)}, got {algo!r}")
         if min(safety_min, d_wp, d_goal, no_progress_s, scan_timeout) <= 0:
@@ -48,7 +50,7 @@ def register(app: typer.Typer) -> None:
         fcfg = FollowerConfig(d_wp=d_wp, d_goal=d_goal, safety_stop=not no_safety_stop, safety_min=safety_min,
                               no_progress_s=no_progress_s)
         node = ControllerNode(ctrl, opts, keys, ControllerNodeConfig(scan_timeout=scan_timeout, follower=fcfg,
-                                                                       lockstep=lockstep))
+                                                                       lockstep=lockstep, pose_source=pose_source))
         import gc
 
         # torch, the weights and zenoh leave ~300k long-lived objects: frozen, the collector's older

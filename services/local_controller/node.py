@@ -8,7 +8,11 @@ A thin adapter around :class:`follower.WaypointFollower`:
 - the Odometry used for a scan is the newest one not older than the scan (waited for briefly, since
   the two arrive on different keys); it is pulled by the scan's own thread (:class:`LatestOdometry`);
 - no scan for ``scan_timeout`` (0.5 s) -> a zero command (seq -1), repeated while the silence lasts;
-- waypoints (Path) replace the current path; NavStatus and Replan are published as the core emits them.
+- waypoints (Path) replace the current path; NavStatus and Replan are published as the core emits them;
+- ``pose_source="pose"`` (``agv up --localize``): the follower drives on the odometry mapped through a
+  localiser's newest PoseEstimate (common/pose_correction.py: tf's map -> odom), not on the
+  drifting odometry; before the first estimate it holds still, and a lost localisation (no estimate
+  for 1 s, or a position std over 0.25 m) stops the robot and fails the goal, saying why in NavStatus.
 
 Defence in depth (common/bounds.py): odometry, paths and the sim's collision reports whose
 coordinates lie beyond +-1e4 m (the controller has no map), odometry with absurd speeds, a path over
@@ -27,10 +31,18 @@ from dataclasses import dataclass
 import zenoh
 
 from common import codec
-from common.bounds import check_odometry, check_path, check_replan, check_scan, default_area
+from common.bounds import (
+    check_odometry,
+    check_path,
+    check_pose_estimate,
+    check_replan,
+    check_scan,
+    default_area,
+)
 from common.keys import Keys
-from common.messages import LaserScan, NavStatus, Odometry, Path, Replan, Twist
+from common.messages import LaserScan, NavStatus, Odometry, Path, PoseEstimate, Replan, Twist
 from common.node import Node
+from common.pose_correction import POSE_SOURCES, PoseCorrection
 from common.transport import QoS, ZenohOptions
 from services.local_controller.core import Controller
 from services.local_controller.follower import FollowerConfig, WaypointFollower
@@ -88,6 +100,11 @@ class ControllerNodeConfig:
     lockstep: bool = False
     hold_timeout: float = 5.0     # lockstep: wall s a scan may be held waiting for a path
     follower: FollowerConfig = FollowerConfig()
+    pose_source: str = "odom"     # or "pose": a localiser's {ns}/{robot}/pose
+
+    def __post_init__(self) -> None:
+        if self.pose_source not in POSE_SOURCES:
+            raise ValueError(f"--pose-source must be {' or '.join(POSE_SOURCES)}, not {self.pose_source!r}")
 
 
 class ControllerNode:
@@ -118,10 +135,30 @@ class ControllerNode:
                             check=lambda m: check_path(m, area))
         self.node.subscribe(keys.replan, Replan, self._on_replan, QoS.COMMAND, check=lambda m: check_replan(m, area))
         self.node.subscribe(keys.laser_scan, LaserScan, self._on_scan, QoS.SENSOR, check=check_scan)
+        self._correction = PoseCorrection() if cfg.pose_source == "pose" else None
+        self._pose_lock = threading.Lock()
+        if self._correction is not None:
+            self.node.subscribe(keys.pose, PoseEstimate, self._on_pose_estimate, QoS.SENSOR,
+                                check=lambda m: check_pose_estimate(m, area))
 
     # ---- handlers (subscriber worker threads, never zenoh's) ---------------------------------
     def _on_odom(self, msg: Odometry, key: str) -> None:
         self._odom = msg  # in-process callers (bench/controller_path.py) hand odometry in directly
+
+    def _on_pose_estimate(self, msg: PoseEstimate, key: str) -> None:
+        with self._pose_lock:
+            self._correction.on_pose(msg)  # type: ignore[union-attr]
+
+    def _localised(self, odom: Odometry) -> tuple[Odometry | None, str | None]:
+        """(the pose to drive on, why the localisation is lost): the odometry itself without a
+        localiser; (None, None) before its first estimate."""
+        if self._correction is None:
+            return odom, None
+        with self._pose_lock:
+            self._correction.on_odom(odom)
+            pose = self._correction.apply(odom)
+            lost = self._correction.lost() if pose is not None else None
+        return pose, lost
 
     def _newest_odom(self) -> Odometry | None:
         msg = self._odom_in.poll()
@@ -187,9 +224,15 @@ class ControllerNode:
                     self._publish_status(scan)
                 return
         odom = self._odom_for(scan)
+        lost = None
+        if odom is not None:
+            odom, lost = self._localised(odom)
         if odom is None:  # no pose yet: hold still, but answer so lockstep goes on
             tw = Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq)
             self.cmd.put(tw)
+            return
+        if lost is not None:
+            self._stop_lost(scan, odom, lost)
             return
         with self._lock:
             try:
@@ -207,9 +250,25 @@ class ControllerNode:
             self.replan.put(res.replan)
             self.log.info("blocked at (%.2f, %.2f): replan requested", res.replan.x, res.replan.y)
 
+    def _stop_lost(self, scan: LaserScan, pose: Odometry, why: str) -> None:
+        """A lost localisation: stop, and fail the goal being driven (once), saying why."""
+        self.cmd.put(Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq))
+        st = None
+        with self._lock:
+            driving = self.follower.state == "driving"
+            if driving:
+                self.follower.fail(f"localisation lost: {why}")
+                st = self.follower.status_now(scan.stamp, pose)
+        if driving:
+            self.log.warning("localisation lost (%s): stopped", why)
+            if st is not None:
+                self.status.put(st)
+
     def _publish_status(self, scan: LaserScan) -> None:
         """While holding in lockstep, NavStatus still goes out (once per state change)."""
         odom = self._newest_odom()
+        if odom is not None and self._correction is not None:
+            odom = self._localised(odom)[0]
         if odom is None:
             return
         with self._lock:
