@@ -64,10 +64,10 @@ class Role:
 ROLES: dict[str, Role] = {
     "sim": Role("agv sim", publishes=("odom", "laser_scan", "ground_truth", "replan", "map"), reads=("cmd_vel",),
                 serves=("map", "sim_reset"), services=("sim",)),
-    "planner": Role("agv planner", publishes=("waypoints", "nav_status"), reads=("map", "odom", "goal", "replan"),
+    "planner": Role("agv planner", publishes=("waypoints", "nav_status"), reads=("map", "odom", "pose", "goal", "replan"),
                     serves=("waypoints",), asks=("map",), services=("global_planner",)),
     "controller": Role("agv controller", publishes=("cmd_vel", "nav_status", "replan"),
-                       reads=("odom", "laser_scan", "waypoints", "replan"), asks=("waypoints",),
+                       reads=("odom", "laser_scan", "pose", "waypoints", "replan"), asks=("waypoints",),
                        services=("local_controller",)),
     "trainer": Role("agv trainer", publishes=("policy", "experience_ack"), reads=("experience", "episodes"),
                     serves=("policy",), services=("trainer",)),
@@ -80,6 +80,10 @@ ROLES: dict[str, Role] = {
                    asks=("map", "waypoints", "policy", "replay_everything")),
     "replay": Role("agv replay --into <ns>-replay", publishes=("replay_everything",), serves=("replay_everything",),
                    services=("replay",)),
+    "mapper": Role("agv mapper (the map it builds and the pose it corrects)", publishes=("map", "pose"),
+                   reads=("odom", "laser_scan"), serves=("map",), services=("mapper",)),
+    "localizer": Role("agv localize (the map file it serves and the pose on it)", publishes=("map", "pose"),
+                      reads=("odom", "laser_scan"), serves=("map",), services=("localizer",)),
     "ros2": Role("agv ros2 (the bridge; its ROS 2 side is the domain's keys)", publishes=("cmd_vel", "goal"),
                  reads=("laser_scan", "odom", "waypoints", "map"), asks=("map",), services=("ros2",), ros2=True),
 }

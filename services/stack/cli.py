@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import sys
 import threading
 import time
@@ -51,14 +52,26 @@ def _zenoh_args(zenoh: ZenohArgs) -> list[str]:
     return args
 
 
+@dataclasses.dataclass(frozen=True)
+class Localize:
+    """`agv up --map site.yaml --localize`: the map file served by `agv localize` (the sim serves
+    none), the sim's odometry drifting, a localiser per robot, and planner and controller on its pose."""
+
+    map_yaml: str
+    initial_pose: tuple[float, float, float] | None = None  # None: global localisation
+    odom_noise: tuple[float, float] = (0.02, 0.5)          # velocity error, deg/s drift
+
+
 def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str | Sequence[str], seed: int,
                 clock: str, rtf: float, zargs: list[str], embedded_router: str | None,
                 role_args: dict[str, list[str]] | None = None, view_port: int | None = None,
-                weights: dict[str, str] | None = None):
+                weights: dict[str, str] | None = None, localize: Localize | None = None):
     """The router (when embedded), one sim with every robot, a planner and a controller per robot
     (named planner-r1, controller-r1 when there are several), and `agv view` on ``view_port`` when
     given; ``role_args`` adds options to a service by its role name (`agv up --secure`: each its own
-    client config); ``weights`` maps a learned part (planner, controller) to its safetensors file."""
+    client config); ``weights`` maps a learned part (planner, controller) to its safetensors file;
+    ``localize`` adds `agv localize` per robot (the first also serves the map) and puts planner and
+    controller on its pose."""
     from services.stack.supervisor import ServiceSpec, agv_argv
 
     robots = (robot,) if isinstance(robot, str) else tuple(robot)
@@ -70,13 +83,23 @@ def stack_specs(world: str, planner: str, controller: str, ns: str, robot: str |
     if embedded_router:
         specs.append(ServiceSpec("router", agv_argv("router", "--listen", embedded_router)))
     fleet = ["--robots", ",".join(robots)] if len(robots) > 1 else ["--robot", robots[0]]
+    sim_loc: list[str] = []
+    if localize is not None:
+        ve, drift_deg = localize.odom_noise
+        sim_loc = ["--no-map", "--odom-vel-error", str(ve), "--odom-drift", str(math.radians(drift_deg))]
     specs.append(ServiceSpec("sim", agv_argv("sim", "--world", world, *fleet, "--clock", clock, "--rtf", str(rtf),
-                                             "--seed", str(seed), *common, *own.get("sim", []))))
-    for r in robots:
+                                             "--seed", str(seed), *sim_loc, *common, *own.get("sim", []))))
+    for i, r in enumerate(robots):
         suffix = f"-{r}" if len(robots) > 1 else ""
+        pose = ["--pose-source", "pose"] if localize is not None else []
+        if localize is not None:
+            init = ["--initial-pose", *(str(v) for v in localize.initial_pose)] if localize.initial_pose else []
+            specs.append(ServiceSpec("localizer" + suffix, agv_argv(
+                "localize", "--map", localize.map_yaml, "--robot", r, *init,
+                *([] if i == 0 else ["--no-serve-map"]), *common, *own.get("localizer", []))))
         for part, algo in (("planner", planner), ("controller", controller)):
             w = ["--weights", weights[part]] if weights and part in weights else []
-            specs.append(ServiceSpec(part + suffix, agv_argv(part, "--algo", algo, "--robot", r, *w, *common,
+            specs.append(ServiceSpec(part + suffix, agv_argv(part, "--algo", algo, "--robot", r, *w, *pose, *common,
                                                              *own.get(part, []))))
     if view_port is not None:
         specs.append(ServiceSpec("viewer", agv_argv("view", "--port", str(view_port), *common,
@@ -104,10 +127,20 @@ def up(
     weights: Annotated[list[str] | None, typer.Option("--weights", metavar="PART=FILE", help="safetensors weights of "
                                                       "a learned part: planner=FILE or controller=FILE (repeatable, "
                                                       "or comma-separated; default: the shipped ones)")] = None,
+    map_yaml: Annotated[str | None, typer.Option("--map", help="with --localize: the built map (agv map's YAML) "
+                                                 "the planner plans on and the robot localises on")] = None,
+    localize: Annotated[bool, typer.Option("--localize", help="drive on a localised pose: agv localize per robot "
+                                           "on --map, the sim's odometry drifting (--odom-noise)")] = False,
+    initial_pose: Annotated[tuple[float, float, float] | None, typer.Option(
+        "--initial-pose", metavar="X Y THETA", help="with --localize: where the robot starts on the map; "
+        "without it, global localisation")] = None,
+    odom_noise: Annotated[str, typer.Option("--odom-noise", help="with --localize: VELOCITY_ERROR,DRIFT_DEG_S "
+                                            "of the sim's odometry")] = "0.02,0.5",
     zenoh: ZenohArgs = ZenohArgs(),
 ) -> None:
     """Start sim, planner and controller as supervised processes (a crashed one is restarted);
-    with --robots, one sim with the whole fleet and a planner and a controller per robot."""
+    with --robots, one sim with the whole fleet and a planner and a controller per robot;
+    with --map site.yaml --localize, a localiser per robot, and planner and controller on its pose."""
     setup_logging()
     _quiet_counters(stats)
     from common.transport import rendezvous_endpoint
@@ -117,6 +150,7 @@ def up(
     _check_world(world)
     fleet = _fleet(robots, zenoh)
     parts = _weights(weights, planner, controller)
+    loc = _localize(map_yaml, localize, initial_pose, odom_noise, fleet)
     zenoh.options()
     view_at = _view_port(view, view_port)
     explicit = bool(zenoh.connect or zenoh.listen or zenoh.zenoh_config)
@@ -128,7 +162,7 @@ def up(
         with SecureStack(zenoh.ns) as sec:
             specs = [sec.router_spec(), *stack_specs(world, planner, controller, zenoh.ns, fleet, seed, clock,
                                                       rtf, [], None, role_args=sec.role_args(),
-                                                      view_port=view_at, weights=parts)]
+                                                      view_port=view_at, weights=parts, localize=loc)]
             sec.announce()
             code = Supervisor(specs).run()
         raise typer.Exit(code)
@@ -137,9 +171,33 @@ def up(
         logging.getLogger("agv.up").info("a router or peer already listens at %s: joining it", router)
         router, zenoh = None, dataclasses.replace(zenoh, connect=(rendezvous_endpoint(),))
     specs = stack_specs(world, planner, controller, zenoh.ns, fleet, seed, clock, rtf,
-                        _zenoh_args(zenoh), router, view_port=view_at, weights=parts)
+                        _zenoh_args(zenoh), router, view_port=view_at, weights=parts, localize=loc)
     # 1 when the supervisor gave a service up (it said why in one line): docker or systemd sees it
     raise typer.Exit(Supervisor(specs).run())
+
+
+def _localize(map_yaml: str | None, localize: bool, initial_pose, odom_noise: str,
+              fleet: tuple[str, ...]) -> Localize | None:
+    """--map / --localize / --initial-pose checked together (one line, exit 2, before anything starts)."""
+    if not localize:
+        if map_yaml or initial_pose:
+            fail("--map and --initial-pose go with --localize (without it the sim serves the world's own map)")
+        return None
+    if not map_yaml:
+        fail("--localize needs --map site.yaml (agv map builds one)")
+    if initial_pose is not None and len(fleet) > 1:
+        fail("--initial-pose is one robot's: with --robots each robot localises globally")
+    from pathlib import Path
+
+    _check_map_file(map_yaml)
+    if initial_pose is not None:
+        from common.grid import load_map_server
+
+        grid = load_map_server(map_yaml)
+        if not all(math.isfinite(v) for v in initial_pose) or not grid.in_bounds(*grid.world_to_cell(*initial_pose[:2])):
+            fail(f"--initial-pose {initial_pose} is not on the map {map_yaml}")
+    return Localize(str(Path(map_yaml).resolve()), tuple(initial_pose) if initial_pose else None,
+                    odom_noise_option(odom_noise))
 
 
 def _fleet(robots: str | None, zenoh: ZenohArgs) -> tuple[str, ...]:

@@ -22,9 +22,9 @@ def test_shipped_file_equals_the_generated_one(name):
         f"deploy/zenoh/{name} is stale: run python -m services.security.roles deploy/zenoh"
 
 
-def test_roles_are_the_issues_eight_and_replay_and_ros2():
+def test_roles_are_the_issues_eight_and_replay_mapper_localizer_and_ros2():
     assert roles.ROLE_NAMES == ("sim", "planner", "controller", "trainer", "actor", "recorder", "operator", "viewer",
-                                "replay", "ros2")
+                                "replay", "mapper", "localizer", "ros2")
 
 
 def test_every_name_in_the_table_is_a_key_pattern():
