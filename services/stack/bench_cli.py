@@ -44,6 +44,9 @@ def nav_cmd(
                                                         "default)")] = None,
     localize: Annotated[bool, typer.Option("--localize", help="with --odom-noise: the stack drives on the pose "
                                            "localised on the world's map from the scans, not on the odometry")] = False,
+    map_dir: Annotated[str | None, typer.Option("--map-dir", help="with --localize: built maps, one per site "
+                                                "(scripts/bench_site_maps.sh writes them with agv map), planned "
+                                                "and localised on in place of each world's raster")] = None,
     jobs: Annotated[int, typer.Option(help="worker processes (spawned, one thread each); 1 = this process")] = 1,
     out: Annotated[str | None, typer.Option(help="output folder (default runs/bench_nav-<time>)")] = None,
     controller_weights: Annotated[str | None, typer.Option(
@@ -81,9 +84,12 @@ def nav_cmd(
     noise = None
     if localize and odom_noise is None:
         fail("--localize corrects the odometry's drift: give --odom-noise too (e.g. 0.02,0.5)")
+    if map_dir is not None and not localize:
+        fail("--map-dir goes with --localize (the robot localises on the built maps)")
     if odom_noise is not None:
         try:
-            noise = dataclasses.replace(nav.OdomNoise.parse(odom_noise), localize=localize)
+            noise = dataclasses.replace(nav.OdomNoise.parse(odom_noise), localize=localize,
+                                        map_dir=str(Path(map_dir).resolve()) if map_dir else None)
         except ValueError as e:
             fail(str(e))
     folder = Path(out) if out else Path("runs") / f"bench_nav-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -101,13 +107,20 @@ def nav_cmd(
     err = Console(stderr=True, width=None if sys.stderr.isatty() else 140)
     t0 = time.perf_counter()
     suite = nav.build_suite(fams, k, m)
+    if map_dir is not None:
+        missing = sorted({nav.site_map_name(t.world) for t in suite.tasks
+                          if not (Path(map_dir) / nav.site_map_name(t.world)).is_file()})
+        if missing:
+            fail(f"--map-dir {map_dir}: no built map for {len(missing)} site(s), e.g. {missing[0]} "
+                 f"(scripts/bench_site_maps.sh {map_dir} builds them)")
     n_cells = len(suite.cells)
     err.print(f"bench nav: {n_cells} cells x {k} worlds x {m} episodes = {suite.n_episodes} episodes per method, "
               f"{len(method_list)} methods ({', '.join(x.name for x in method_list)}): "
               f"{suite.n_episodes * len(method_list)} episodes; lidar noise {nav.LIDAR_NOISE_STD} m, "
               f"{nav.LIDAR_DROPOUT:.0%} dropouts; odometry noise "
               + (f"{noise.velocity_error:g} velocity error, {noise.drift_deg_s:g} deg/s drift"
-                 + (", localised on the map" if noise.localize else "") if noise else "off")
+                 + (", localised on the " + ("built maps" if noise.map_dir else "world's map") if noise.localize else "")
+                 if noise else "off")
               + f"; {jobs} job{'s' if jobs > 1 else ''}")
     records = _run(suite, method_list, noise, jobs, err)
     wall = time.perf_counter() - t0
@@ -119,7 +132,8 @@ def nav_cmd(
                       "lidar_noise": {"sigma": nav.LIDAR_NOISE_STD, "dropout": nav.LIDAR_DROPOUT},
                       "odom_noise": None if noise is None else {"velocity_error": noise.velocity_error,
                                                                 "drift_deg_s": noise.drift_deg_s,
-                                                                "localize": noise.localize},
+                                                                "localize": noise.localize,
+                                                                "map_dir": noise.map_dir},
                       "suite_sha256": nav.fingerprint(suite), "seed_base": nav.SEED_BASE, "benchmark_seed_min": nav.procgen.BENCHMARK_SEED_MIN,
                       "min_goal_distance": nav.MIN_GOAL_DISTANCE, "ground_truth_tol": nav.GROUND_TRUTH_TOL},
            "episodes_per_method": suite.n_episodes, "wall_s": round(wall, 1),

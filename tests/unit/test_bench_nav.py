@@ -173,6 +173,9 @@ def test_a_bad_method_is_one_line_rc_2():
     (["--families", "garage"], ["unknown family 'garage'"]),
     (["--odom-noise", "2%"], ["--odom-noise"]),
     (["--localize"], ["--localize", "--odom-noise"]),
+    (["--map-dir", "/tmp"], ["--map-dir", "--localize"]),
+    (["--odom-noise", "0.02,0.5", "--localize", "--map-dir", "/nonexistent", "--quick", "--families", "office"],
+     ["no built map for 1 site(s)", "gen_office_seed-1000000.yaml", "scripts/bench_site_maps.sh"]),
     (["--worlds-per-cell", "0"], ["--worlds-per-cell"]),
     (["--controller-weights", "/nonexistent.safetensors"], ["--controller-weights", "no such file"]),
     (["--methods", "astar+oddpg", "--controller-weights", "services/local_controller/weights/dqn.safetensors"],
@@ -196,10 +199,16 @@ def test_a_worker_payload_runs_the_same_task():
     suite = nav.build_suite(["office"], worlds_per_cell=1, episodes_per_world=1)
     t = suite.tasks[0]
     d = json.loads(nav.payload(t, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5)))
-    assert nav.Task.from_json(d["task"]) == t and d["method"] == "astar+pid" and d["odom_noise"] == [0.02, 0.5, False]
+    assert nav.Task.from_json(d["task"]) == t and d["method"] == "astar+pid" and d["odom_noise"] == [0.02, 0.5, False, None]
     assert d["controller_weights"] is None
     d = json.loads(nav.payload(t, nav.Method("astar", "pid"), nav.OdomNoise(0.02, 0.5, localize=True)))
     assert nav.OdomNoise(*d["odom_noise"]).localize
+
+
+def test_a_sites_map_serves_its_movers_variant_too():
+    assert nav.site_world("gen:warehouse:seed=1000000:aisle=0.9:movers=2") == "gen:warehouse:seed=1000000:aisle=0.9"
+    assert nav.site_map_name("gen:warehouse:seed=1000000:aisle=0.9:movers=2") == \
+        nav.site_map_name("gen:warehouse:seed=1000000:aisle=0.9") == "gen_warehouse_seed-1000000_aisle-0.9.yaml"
 
 
 def test_with_localize_the_stack_drives_on_the_localised_pose():

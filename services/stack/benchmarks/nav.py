@@ -36,6 +36,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -332,6 +333,9 @@ class OdomNoise:
     # the stack localises on the world's raster (services/mapper/amcl.py, from each episode's start)
     # and drives on that estimate instead of the drifting odometry (NavStack's localize)
     localize: bool = False
+    # with localize: a folder of built maps (agv map), one per site (site_map_name): the planner plans
+    # on it and the robot localises on it, in place of the world's raster
+    map_dir: str | None = None
 
     def sim_config(self, cls):
         return cls(velocity_error=self.velocity_error, heading_drift=math.radians(self.drift_deg_s))
@@ -343,13 +347,30 @@ class OdomNoise:
         return OdomNoise(*parse_odom_noise(text))
 
 
+def site_world(world: str) -> str:
+    """The static site of a generated world: its name without the movers (a cell's movers variant
+    has its static variant's layout, so one built map serves both)."""
+    return ":".join(p for p in world.split(":") if not p.startswith("movers="))
+
+
+def site_map_name(world: str) -> str:
+    """The file name (YAML) of a site's built map in a --map-dir folder."""
+    return site_world(world).replace(":", "_").replace("=", "-") + ".yaml"
+
+
+def site_map(world: str, odom_noise: OdomNoise | None) -> str | None:
+    if odom_noise is None or not odom_noise.map_dir:
+        return None
+    return str(Path(odom_noise.map_dir) / site_map_name(world))
+
+
 def make_stack(world: str, method: Method, odom_noise: OdomNoise | None = None):
     """A NavStack with the benchmark's sensing: lidar noise on, the sim's odometry noise if asked for."""
     from services.sim.core import OdomNoiseConfig
     from services.stack.core import NavStack
 
     stack = NavStack(world, method.planner, method.controller, controller_weights=method.controller_weights,
-                     localize=bool(odom_noise and odom_noise.localize))
+                     localize=bool(odom_noise and odom_noise.localize), map_file=site_map(world, odom_noise))
     core = stack.core
     # both are read by SimCore on every reset / scan / step (NavStack resets the sim per episode,
     # which seeds the lidar's and the odometry's streams from the episode's seed)
@@ -409,7 +430,8 @@ def work(payload: str) -> str:
 def payload(task: Task, method: Method, odom_noise: OdomNoise | None) -> str:
     return json.dumps({"task": task.to_json(), "method": method.name, "controller_weights": method.controller_weights,
                        "odom_noise": None if odom_noise is None else [odom_noise.velocity_error,
-                                                                      odom_noise.drift_deg_s, odom_noise.localize]})
+                                                                      odom_noise.drift_deg_s, odom_noise.localize,
+                                                                      odom_noise.map_dir]})
 
 
 # ---------------------------------------------------------------------------- results
