@@ -34,7 +34,7 @@ class FrontierConfig:
     blacklist_radius: float = 0.4  # m: a goal within this of a failed one is not tried again
     min_distance: float = 0.3    # m: goals nearer than this to the robot are skipped (it has looked round)
     max_candidates: int = 40     # goal cells tried per cluster for a line of sight
-    avoid_margin: float = 0.35   # m a goal keeps from an avoid disc's edge (robot radius + the mover shield's margin)
+    avoid_margin: float = 0.5    # m a goal keeps from an avoid disc's edge (robot radius + the mover shield's margin + 0.18)
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ class ExploreConfig:
     mapper: MapperConfig = MapperConfig()
     mover_sense_range: float = 6.0  # m: returns tracked for movers (their returns stay out of the map)
     mover_mask_margin: float = 0.15  # m beyond a tracked mover's radius whose returns stay out of the map
+    lane_plan_margin: float = 0.3   # m: plans keep this beyond a lane's discs (+ the robot's inflation) where they can
 
 
 @dataclass
@@ -106,6 +107,7 @@ class Explorer:
         self.tracker = MoverTracker(MoverConfig(sense_range=cfg.mover_sense_range))
         self.shield = MoverShield()
         self.n_shielded = 0  # scans whose command the mover shield changed
+        self._drop = np.zeros(0, bool)  # this scan's tracker points that are a mover's
         self.mapper = Mapper(cfg.mapper)
         # the world's own raster, on the mapper's lattice (whole multiples of the resolution from
         # the origin): a world whose bounds are not on it (gen: worlds) is rasterised over its
@@ -245,18 +247,24 @@ class Explorer:
         """The scan with the returns of moving things dropped (inf: the beam says nothing): those of
         a segment the tracker saw move, and those within reach of a tracked mover's disc."""
         tr = self.tracker
-        if not len(tr.points) or not (tr.moving_mask.any() or movers):
+        drop = self._mover_points(movers)
+        if not drop.any():
             return ranges
         beam = np.flatnonzero(np.isfinite(ranges) & (ranges < tr.cfg.sense_range))  # tr.points' beams
+        out = ranges.copy()
+        out[beam[drop]] = np.inf
+        return out
+
+    def _mover_points(self, movers) -> np.ndarray:
+        """Which of the tracker's points (this scan's) are a mover's: in a segment seen to move, or
+        within reach of a tracked mover's disc (a mover sliding along its own outline can look still)."""
+        tr = self.tracker
         drop = tr.moving_mask.copy()
         for m in movers:
             d = np.hypot(tr.points[:, 0] - m.center[0], tr.points[:, 1] - m.center[1])
             drop |= d < m.radius + self.cfg.mover_mask_margin
-        if not drop.any():
-            return ranges
-        out = ranges.copy()
-        out[beam[drop]] = np.inf
-        return out
+        self._drop = drop
+        return drop
 
     def _guard(self, cmd: tuple[float, float], pose: Odometry, movers, goal) -> tuple[float, float]:
         """Every command, whatever the explorer is doing (driving, turning to look, standing at a
@@ -265,10 +273,25 @@ class Explorer:
         trail = self.tracker.trail()
         if not movers and not len(trail):
             return cmd
-        static = self.tracker.points[~self.tracker.moving_mask]
-        out = self.shield.filter(cmd, (pose.x, pose.y, pose.theta), (pose.v, pose.w), movers, static, trail, goal)
+        static = self.tracker.points[~self._drop]  # a mover's returns are not walls to keep clear of
+        xyt = (pose.x, pose.y, pose.theta)
+        out = self.shield.filter(cmd, xyt, (pose.v, pose.w), movers, static, trail, goal)
         self.n_shielded += int(self.shield.last_override)
+        if self.shield.last_override and movers and out[0] < 0.05:
+            out = self._turn_away(out, pose, movers)
         return out
+
+    def _turn_away(self, cmd: tuple[float, float], pose: Odometry, movers) -> tuple[float, float]:
+        """The shield found nothing clear and stands the robot still: turn it in place away from the
+        nearest mover instead, so that driving off becomes a clear command (the robot cannot
+        reverse, and the shield's lattice holds one command per rollout, never a turn then a drive)."""
+        xyt = (pose.x, pose.y, pose.theta)
+        if np.isinf(self.shield.time_to_contact(self.shield.rollout(xyt, (pose.v, pose.w), np.array([cmd])), movers)[0]):
+            return cmd  # standing still is clear
+        m = min(movers, key=lambda m: math.hypot(m.center[0] - pose.x, m.center[1] - pose.y))
+        away = math.atan2(pose.y - m.center[1], pose.x - m.center[0])
+        err = math.remainder(away - pose.theta, 2 * math.pi)
+        return 0.0, math.copysign(self.shield.cfg.w_max, err) if abs(err) > 0.2 else cmd[1]
 
     def _path_clear(self, grid: GridMap, pose: Odometry, now: float) -> bool:
         """The rest of the follower's path is still collision-free on the planner's cost map of
@@ -288,7 +311,7 @@ class Explorer:
         lanes = self.tracker.trail()
         r = None
         if len(lanes):  # round the lanes movers ran in where the site allows (crossing one is the shield's)
-            self.planner.set_map(grid.with_obstacles(lanes[:, :2], float(lanes[:, 2].max())))
+            self.planner.set_map(grid.with_obstacles(lanes[:, :2], float(lanes[:, 2].max()) + self.cfg.lane_plan_margin))
             r = self.planner.plan((pose.x, pose.y), goal, now)
         if r is None or r.status == "no_path":
             self.planner.set_map(grid)
