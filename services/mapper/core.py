@@ -70,6 +70,7 @@ class MapperConfig:
     max_range: float = 9.5        # m: returns at or past this are not used
     hit_depth: float = 0.025      # m: a return marks the point this far into its obstacle
     surface_cells: bool = True    # the map marks cells an obstacle's face only partly covers (LogOddsGrid.surface_cells)
+    surface_margin: float = 0.004  # m: ... when their mean face lies this far inside it (4 mm: the poses are good to ~5 mm, a face on a cell boundary stays out)
     normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching
@@ -300,11 +301,13 @@ class LogOddsGrid:
     def free(self) -> np.ndarray:
         return self.L < self.cfg.l_free_thresh
 
-    def surface_cells(self, min_hits: int = 4, margin: float = 0.01) -> np.ndarray:
+    def surface_cells(self, min_hits: int = 4, margin: float | None = None) -> np.ndarray:
         """Cells an obstacle only partly covers: where an occupied cell's mean measured surface
         point (the mean of many returns: a few mm, where one return is +-1 cm) lies in a
         neighbouring cell, at least ``margin`` inside it, that cell holds the obstacle's face too
         (a face 1-2 cm into a cell, which the marks half a cell behind it step over)."""
+        if margin is None:
+            margin = self.cfg.surface_margin
         occ = self.occupied()
         h = self.hits
         r, c = np.nonzero(occ & (h[..., 2] >= min_hits))

@@ -270,3 +270,19 @@ def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
         assert (t[int(r), int(c)] == OCCUPIED) == (want == OCCUPIED), (face, t[int(r), int(c)])
         _, c_in = g.cell(3.075, 0.0)
         assert t[int(r), int(c_in)] == OCCUPIED
+
+
+def test_a_face_a_few_mm_into_a_cell_marks_it_at_the_default_margin():
+    """A face at x = 3.043 covers 7 mm of the cell [3.0, 3.05) (the world's raster marks any
+    overlap; the generated worlds' walls often lie so): the mean surface point, good to ~1 mm, marks
+    it with the default 4 mm margin, where the old 1 cm margin left it free."""
+    rng = np.random.default_rng(2)
+    g = LogOddsGrid(MapperConfig(), center=(0.0, 0.0))
+    room = (-3.0, -2.0, 3.043, 2.0)
+    for k in range(8):
+        p = (0.0, 0.3 * (k - 4) / 4, 0.2 * (k - 4) / 4)
+        g.integrate(p, cast(p, room=room, boxes=()) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+    r, c = g.cell(3.025, 0.0)
+    assert g.surface_cells()[int(r), int(c)]
+    assert g.trinary()[int(r), int(c)] == OCCUPIED
+    assert not g.surface_cells(margin=0.01)[int(r), int(c)]
