@@ -70,7 +70,7 @@ class MapperConfig:
     max_range: float = 9.5        # m: returns at or past this are not used
     hit_depth: float = 0.025      # m: a return marks the point this far into its obstacle
     surface_cells: bool = True    # the map marks cells an obstacle's face only partly covers (LogOddsGrid.surface_cells)
-    surface_margin: float = 0.004  # m: ... when their mean face lies this far inside it (4 mm: the poses are good to ~5 mm, a face on a cell boundary stays out)
+    surface_margin: float = 0.006  # m: ... when their mean face lies this far inside it (at 4 mm the warehouse's racks, on cell boundaries, gained cells under ~8 mm pose error)
     normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching

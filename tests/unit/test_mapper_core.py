@@ -273,12 +273,12 @@ def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
 
 
 def test_a_face_a_few_mm_into_a_cell_marks_it_at_the_default_margin():
-    """A face at x = 3.043 covers 7 mm of the cell [3.0, 3.05) (the world's raster marks any
+    """A face at x = 3.042 covers 8 mm of the cell [3.0, 3.05) (the world's raster marks any
     overlap; the generated worlds' walls often lie so): the mean surface point, good to ~1 mm, marks
-    it with the default 4 mm margin, where the old 1 cm margin left it free."""
+    it with the default 6 mm margin, where the old 1 cm margin left it free."""
     rng = np.random.default_rng(2)
     g = LogOddsGrid(MapperConfig(), center=(0.0, 0.0))
-    room = (-3.0, -2.0, 3.043, 2.0)
+    room = (-3.0, -2.0, 3.042, 2.0)
     for k in range(8):
         p = (0.0, 0.3 * (k - 4) / 4, 0.2 * (k - 4) / 4)
         g.integrate(p, cast(p, room=room, boxes=()) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
