@@ -51,3 +51,26 @@ def test_explorer_gets_out_of_a_movers_way_and_maps_its_lane_free(tmp_path):
     assert ok.all() and not (cells == OCCUPIED).any()
     assert (cells == FREE).mean() > 0.9
     assert res.scores.iou > 0.8
+
+
+def test_cells_a_mover_stood_in_are_cleared_by_the_free_rays_that_cross_them_later():
+    from services.mapper.core import LogOddsGrid, MapperConfig
+
+    cfg = MapperConfig()
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=6.0)
+    angles = np.linspace(-0.3, 0.3, 61)
+    wall = np.full(61, 2.0)             # a wall 2 m ahead ...
+    mover = wall.copy()
+    mover[25:36] = 1.0                   # ... and a mover standing in front of part of it
+    for _ in range(30):                  # long enough to be saturated (l_max)
+        g.integrate((0.0, 0.0, 0.0), mover, angles)
+    r, c = g.cell(1.0 + cfg.hit_depth, 0.0)
+    assert g.L[int(r), int(c)] == cfg.l_max
+    n = 0
+    while g.trinary()[int(r), int(c)] != FREE:  # it has gone: the beams run on to the wall
+        g.integrate((0.0, 0.0, 0.0), wall, angles)
+        n += 1
+        assert n <= 15
+    # l_max down to the free threshold at l_free per scan: 13 scans, 1.3 s at the lidar's 10 Hz
+    assert n == int(np.ceil((cfg.l_max - cfg.l_free_thresh) / -cfg.l_free))
+    assert g.trinary()[g.cell(2.0 + cfg.hit_depth, 0.0)] == OCCUPIED
