@@ -8,6 +8,13 @@ OpenMP are held to one before numpy loads). "match" is everything before the sca
 branch and bound, the ICP refinement, the covariance); "update" is the log-odds update of the grid.
 
     .venv/bin/python bench/mapper.py [--world arena] [--seconds 120] [--seed 0]
+
+Measured (2-core machine shared with other jobs; median of 3 runs, each next to a run of the mapper
+before the surface_margin change, which leaves the timed code as it was): arena map update
+1.0 ms mean / 1.5 ms p95, scan match 2.4 ms mean / 4.3 ms p95 (before: 1.2 / 1.8, 2.9 / 5.3); maze
+0.8 / 1.0 ms and 2.7 / 4.9 ms (before: 0.8 / 1.2, 2.8 / 4.7). Both within the 10 ms of a 10 Hz scan
+rate; the 13.1 ms scan-match p95 quoted earlier is not reproduced (the slow scans are the ones where
+the likelihood field catches up with the map: 98 % of the slowest 7 % on an arena replay).
 """
 
 from __future__ import annotations
