@@ -6,6 +6,9 @@ run() { name=$1; shift; nice -n 5 .venv/bin/agv map --out runs/mapping/$name.yam
 run arena --world arena --odom-noise 0.02,0.5
 run warehouse --world warehouse --odom-noise 0.02,0.5
 run warehouse_static --world warehouse --odom-noise 0.02,0.5 --no-movers
+run arena_dynamic --world arena_dynamic --odom-noise 0.02,0.5
 run maze --world maze --odom-noise 0.02,0.5
 run gen_clutter3 --world gen:clutter:seed=3:movers=0 --odom-noise 0.02,0.5
 run gen_office5 --world gen:office:seed=5:movers=0 --odom-noise 0.02,0.5
+run gen_warehouse3_movers --world gen:warehouse:seed=3:movers=2 --odom-noise 0.02,0.5
+run gen_warehouse3_static --world gen:warehouse:seed=3:movers=0 --odom-noise 0.02,0.5
