@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 
@@ -36,6 +37,10 @@ def test_localizer_node_serves_the_map_and_tracks_the_true_pose(rendezvous, keys
         assert np.array_equal(served.data, grid.data) and served.origin == grid.origin
         assert odom_pub.wait_matched(5.0) and scan_pub.wait_matched(5.0)
         s.put(keys.odom, b"\x93not odometry")  # malformed: counted, dropped
+        # odometry is latest-wins (a ring of one): let it be read before good odometry follows it
+        end = time.monotonic() + 10
+        while node.node.stats.get(keys.odom).rejected < 1 and time.monotonic() < end:
+            time.sleep(0.01)
         out = runner.reset(seed=1)
         truth = []
         for _ in range(80):
