@@ -33,7 +33,8 @@ class FrontierConfig:
     margin: float = 0.1          # inflation = robot radius + margin (the planner's own may be wider)
     blacklist_radius: float = 0.4  # m: a goal within this of a failed one is not tried again
     min_distance: float = 0.3    # m: goals nearer than this to the robot are skipped (it has looked round)
-    max_candidates: int = 40     # goal cells tried per cluster for a line of sight
+    max_candidates: int = 200    # goal cells tried per cluster for a line of sight (40 gave up on a
+                                 # frontier seen down a narrow gap: gen:corridor width 1.4 ended 26 % explored)
     avoid_margin: float = 0.5    # m a goal keeps from an avoid disc's edge (robot radius + the mover shield's margin + 0.18)
 
 
