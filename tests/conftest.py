@@ -66,16 +66,19 @@ def wait(pred, timeout: float = 10.0, what: str = "it") -> None:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def run_side_by_side(cmds: dict, timeout: float = 180, env: dict | None = None) -> dict:
+def run_side_by_side(cmds: dict, timeout: float = 180, env: dict | None = None,
+                     envs: dict | None = None) -> dict:
     """Run each command (name -> argv) as its own process, all at once, and wait for every one:
     {name: CompletedProcess}. For CLI checks that mostly start up or wait: side by side they take
-    about the time of the slowest instead of the sum."""
+    about the time of the slowest instead of the sum. ``envs`` gives a command (by name) its own
+    environment in place of ``env``."""
     import subprocess
 
     procs = {}
     try:
         for name, argv in cmds.items():
-            procs[name] = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            own = (envs or {}).get(name, env)
+            procs[name] = subprocess.Popen(argv, env=own, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         done = {}
         for name, p in procs.items():
             out, err = p.communicate(timeout=timeout)

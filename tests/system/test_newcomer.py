@@ -220,32 +220,20 @@ node.close()
 def counting_node_runs() -> dict:
     """COUNTING_NODE under each AGV_LOG_STATS setting, each on a rendezvous and namespace of its own,
     all at once (each mostly waits out its 1.5 s)."""
-    import os
     import uuid
 
-    from tests.conftest import child_env, free_port
+    from tests.conftest import child_env, free_port, run_side_by_side
 
-    procs = {}
-    try:
-        for setting in (None, "1", "0"):
-            rendezvous, ns = f"tcp/127.0.0.1:{free_port()}", "t" + uuid.uuid4().hex[:8]
-            env = child_env(rendezvous)
-            env.pop("AGV_LOG_STATS", None)
-            if setting is not None:
-                env["AGV_LOG_STATS"] = setting
-            procs[setting] = subprocess.Popen([sys.executable, "-c", COUNTING_NODE, rendezvous, ns], env=env,
-                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                              cwd=os.getcwd())
-        done = {}
-        for setting, p in procs.items():
-            out, err = p.communicate(timeout=60)
-            done[setting] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
-        return done
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    cmds, envs = {}, {}
+    for setting in (None, "1", "0"):
+        rendezvous, ns = f"tcp/127.0.0.1:{free_port()}", "t" + uuid.uuid4().hex[:8]
+        env = child_env(rendezvous)
+        env.pop("AGV_LOG_STATS", None)
+        if setting is not None:
+            env["AGV_LOG_STATS"] = setting
+        cmds[setting] = [sys.executable, "-c", COUNTING_NODE, rendezvous, ns]
+        envs[setting] = env
+    return run_side_by_side(cmds, timeout=60, envs=envs)
 
 
 @pytest.mark.parametrize("setting, lines", [(None, True), ("1", True), ("0", False)])
