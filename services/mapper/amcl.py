@@ -267,7 +267,8 @@ class ParticleFilter:
             d = np.full(len(a), np.inf)
             d[inside] = self.field.dist[r[inside], col[inside]]
             hit |= live & (d < 0.75 * res)
-            t = np.where(live & ~hit, t + np.maximum(d - 0.5 * res, 0.5 * res), t)
+            # off the map the field is inf: such a beam stops at range_max (no return), never inf
+            t = np.where(live & ~hit, np.minimum(t + np.maximum(d - 0.5 * res, 0.5 * res), self.cfg.range_max), t)
         return np.where(hit, t, np.inf)
 
     def through_walls(self, pose: tuple[float, float, float], ranges: np.ndarray, angles: np.ndarray,

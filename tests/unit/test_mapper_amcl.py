@@ -80,3 +80,16 @@ def test_global_localisation_in_arena_converges_within_30_s_of_driving():
         assert settled_index(pos, head) < 250, (seed, settled_index(pos, head))  # within 25 s of 30
         assert locs[0].converged_at is not None and locs[0].losses == 0 and not locs[0].searching
         assert not any(s.collided for s in steps)
+
+
+def test_expected_ranges_reach_the_walls_and_none_off_the_map():
+    data = np.full((40, 40), FREE, np.int8)  # 2 x 2 m, walls at the bottom, top and left; open right
+    data[0, :] = data[-1, :] = data[:, 0] = OCCUPIED
+    pf = ParticleFilter(GridMap(data, 0.05, (0.0, 0.0)), AmclConfig(n_global=10))
+    down, left, right = pf.expected_ranges((1.0, 1.0, 0.0), np.array([-math.pi / 2, math.pi, 0.0]))
+    # the wall cells end at y = 0.05 / x = 0.05: 0.95 m away, to within the tracing's half cell
+    assert abs(down - 0.95) <= 0.025 and abs(left - 0.95) <= 0.025
+    assert right == np.inf  # off the open side: no return
+    # a return 1 m beyond the bottom wall goes through it; one short of it (a mover) does not
+    ranges = np.array([1.95, 0.5])
+    assert pf.through_walls((1.0, 1.0, 0.0), ranges, np.array([-math.pi / 2, -math.pi / 2])) == 0.5
