@@ -33,7 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from common.grid import OCCUPIED, GridMap
-from services.mapper.core import Estimate, Localizer, compose, inverse, wrap
+from services.mapper.core import Estimate, Localizer, wrap
 
 
 @dataclass(frozen=True)
@@ -130,15 +130,6 @@ class ParticleFilter:
         x = x + self.rng.uniform(-res / 2, res / 2, n)
         y = y + self.rng.uniform(-res / 2, res / 2, n)
         return np.stack([x, y, self.rng.uniform(-math.pi, math.pi, n)], 1)
-
-    def spread_around(self, pose: tuple[float, float, float], std_xy: float, std_theta: float,
-                      n: int | None = None) -> None:
-        n = n or self.cfg.n_track
-        p = np.empty((n, 3))
-        p[:, 0] = self.rng.normal(pose[0], std_xy, n)
-        p[:, 1] = self.rng.normal(pose[1], std_xy, n)
-        p[:, 2] = self.rng.normal(pose[2], std_theta, n)
-        self._set(p)
 
     def _set(self, particles: np.ndarray) -> None:
         self.particles = particles
@@ -353,7 +344,3 @@ class GlobalLocalizer:
             return est
         return Estimate(stamp, pose[0], pose[1], pose[2], cov, False, 0.0)
 
-
-def odom_delta(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    """b in a's frame (for tests and tools)."""
-    return compose(inverse(a), b)
