@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -190,7 +191,8 @@ def _compile_to_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
             dtype = meta["array"][0]
             env[f"dt{i}"] = dtype
             lines += [f"    a = g[{name!r}]",
-                      f"    if type(a) is ndarray and a.ndim and a.dtype == dt{i} and a.flags.c_contiguous:",
+                      # tobytes() writes C order whatever the layout, as _array_map's copy would
+                      f"    if type(a) is ndarray and a.ndim and a.dtype == dt{i}:",
                       f"        x{i} = {{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}",
                       "    else:",
                       f"        x{i} = _array_map(a, dt{i})"]
@@ -288,8 +290,17 @@ def to_map(msg: Message) -> dict[str, Any]:
     return _TO_MAP[type(msg)](msg)
 
 
+_PACKERS = threading.local()
+
+
 def encode(msg: Message) -> bytes:
-    return msgpack.packb(_TO_MAP[type(msg)](msg), use_bin_type=True)
+    # one Packer per thread, kept: msgpack.packb builds a new one per call, 256 KiB buffer and all
+    # (a Packer resets itself after a failed pack, so a bad message leaves nothing behind)
+    try:
+        pack = _PACKERS.pack
+    except AttributeError:
+        pack = _PACKERS.pack = msgpack.Packer(use_bin_type=True).pack
+    return pack(_TO_MAP[type(msg)](msg))
 
 
 # ---------------------------------------------------------------------------- decode

@@ -191,7 +191,10 @@ def test_compiled_codec_paths_match_the_generic_ones(msg, data):
 def test_compiled_encoder_takes_numpy_scalars_and_unusual_arrays_as_the_generic_one():
     msgs = [m.Odometry(np.float32(1.5), np.float64(2.0), 3, 0.5, 0.1, -0.2),
             scan(seq=np.int64(4), ranges=np.arange(6, dtype=np.float64)[::2]),  # float64, strided
-            scan(ranges=[1.0, 2.0])]  # a list
+            scan(ranges=[1.0, 2.0]),  # a list
+            scan(ranges=np.arange(8, dtype=np.float32)[::2]),  # the right dtype, strided
+            m.Path(0.0, "g", "astar", "ok", np.asfortranarray(np.arange(8, dtype=np.float32).reshape(4, 2)))]
     for msg in msgs:
         assert pack(codec.to_map(msg)) == pack(codec._to_map_generic(msg))
         assert codec.decode(codec.encode(msg), type(msg)) == codec.decode(pack(codec._to_map_generic(msg)), type(msg))
+        assert codec.encode(msg) == pack(codec._to_map_generic(msg))
