@@ -171,7 +171,8 @@ def check_scan(msg: LaserScan, b: Bounds = BOUNDS) -> None:
                           f"0 <= range_min <= range_max <= {b.max_range:g} m")
     r = np.asarray(msg.ranges)
     finite = r[np.isfinite(r)]
-    if finite.size and float(np.abs(finite).max()) > b.max_range:
+    # np.maximum.reduce is what .max() ends in, without its Python-level wrapper (~1 us a scan)
+    if finite.size and float(np.maximum.reduce(np.abs(finite))) > b.max_range:
         raise BoundsError(f"LaserScan has finite ranges beyond {b.max_range:g} m")
 
 

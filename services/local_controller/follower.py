@@ -228,14 +228,13 @@ class WaypointFollower:
         self.builder.push_scan(ranges)
         movers = (self.tracker.update(scan.stamp, odom.x, odom.y, odom.theta, ranges, scan.angle_min,
                                       scan.angle_increment) if c.dynamic_avoidance else [])
-        zero = Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq, source="follower")
         if self.state != "driving":
-            return StepResult(zero, self._status(scan.stamp, odom))
+            return StepResult(self._zero(scan), self._status(scan.stamp, odom))
         self._advance(odom)
         goal = self.points[-1]
         if self.index == len(self.points) - 1 and math.hypot(goal[0] - odom.x, goal[1] - odom.y) <= c.d_goal:
             self._set_state("reached", self._recovery_note())
-            return StepResult(zero, self._status(scan.stamp, odom))
+            return StepResult(self._zero(scan), self._status(scan.stamp, odom))
         min_r = _finite_min(ranges)
         # consecutive scans at collision risk (eq. (3)'s count): passing a wall is not being stuck
         self.risk_count = self.risk_count + 1 if min_r <= c.d_collision else 0
@@ -247,15 +246,15 @@ class WaypointFollower:
         rec = self.recovery
         if rec is not None and rec.active:
             done = self._recover(rec.step(self._recovery_input(scan, odom, ranges, movers)), scan, odom, ranges,
-                                 movers, zero)
+                                 movers, self._zero(scan))
             if done is not None:
                 return done
         elif self._blocked(scan.stamp, odom):
             if rec is None:
                 self._set_state("planning", "blocked")
-                return StepResult(zero, self._status(scan.stamp, odom), self._replan(scan, odom))
+                return StepResult(self._zero(scan), self._status(scan.stamp, odom), self._replan(scan, odom))
             done = self._recover(rec.stall(self._recovery_input(scan, odom, ranges, movers)), scan, odom, ranges,
-                                 movers, zero)
+                                 movers, self._zero(scan))
             if done is not None:
                 return done
         elif rec is not None and rec.watching:
@@ -277,9 +276,17 @@ class WaypointFollower:
         src = command_source(own, (v, w), self.controller.last_source)
         return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source=src), self._status(scan.stamp, odom))
 
+    @staticmethod
+    def _zero(scan: LaserScan) -> Twist:
+        """The follower's stop answering ``scan`` (built only on the steps that answer with it)."""
+        return Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq, source="follower")
+
     def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float, min_r: float | None = None) -> float:
         """v after the front stop and the braking cap; ``min_r``: the scan's nearest finite return, if known."""
-        if self._front_min(scan, ranges) < self.cfg.safety_min:
+        # the front beams are some of the beams, so their nearest finite return is no nearer than
+        # min_r: with min_r at or beyond safety_min the front stop cannot bind (the same answer)
+        if ((min_r is None or not min_r >= self.cfg.safety_min)
+                and self._front_min(scan, ranges) < self.cfg.safety_min):
             return 0.0  # hard stop of forward motion; rotation in place is still allowed
         if not v > 0.0 or self._braking_clear(v, _finite_min(ranges) if min_r is None else min_r):
             return v  # what min(v, braking speed) gives: the cap cannot bind (the cap is >= 0)

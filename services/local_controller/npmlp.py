@@ -40,10 +40,13 @@ class NumpyMLP:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = x
+        dot, relu, maximum = np.dot, _relu, np.maximum
         for w, b, act in self.layers:
-            h = np.dot(h, w)  # a new array: the caller's x is never written
+            h = dot(h, w)  # a new array: the caller's x is never written
             h += b
-            if act is not None:
+            if act is relu:
+                maximum(h, 0.0, out=h)  # _relu's call, without a Python frame per layer
+            elif act is not None:
                 act(h, out=h)
         return h
 
