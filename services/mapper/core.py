@@ -51,6 +51,7 @@ import numpy as np
 from scipy import ndimage
 
 from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
+from services.mapper.graph import GraphConfig, PoseGraph, apply, information, relative
 
 
 def logit(p: float) -> float:
@@ -95,6 +96,10 @@ class MapperConfig:
     field_every: int = 3          # scans: the likelihood field catches up with the map at most this often
     spread_gain: float = 40.0     # k of the covariance weights exp(k (s - s_best))
     unmatched_growth: float = 0.05  # std (m, and rad per m) added per metre driven without a match
+    # the back end (services/mapper/graph.py): key scans in a pose graph, loop closure, the map
+    # drawn again from every scan at its corrected pose when an optimisation moves the nodes
+    loop_closure: bool = True
+    graph: GraphConfig = GraphConfig()
 
     @property
     def l_occ_thresh(self) -> float:
@@ -583,27 +588,9 @@ class ScanMatcher:
         start = est.copy()
         if fieldmap.n_occupied < 3:
             return start, score(start), math.inf
-        hits = fieldmap.grid.hits
-        p = fieldmap.pad
-        H, W = fieldmap.coarse.shape
-        inv = 1.0 / fieldmap.res
-        ox, oy = fieldmap.origin
 
         def pairs(e, reject: float):
-            """(ok, points x, y, their pair's x, y, normals) for the pose e."""
-            c, s = math.cos(e[2]), math.sin(e[2])
-            qx = e[0] + c * px - s * py
-            qy = e[1] + s * px + c * py
-            col = np.minimum(np.maximum(((qx - ox) * inv).astype(np.int64), 0), W - 1)
-            row = np.minimum(np.maximum(((qy - oy) * inv).astype(np.int64), 0), H - 1)
-            nr, nc = fieldmap.near[row, col, 0], fieldmap.near[row, col, 1]
-            hr = np.minimum(np.maximum(nr - p, 0), hits.shape[0] - 1)
-            hc = np.minimum(np.maximum(nc - p, 0), hits.shape[1] - 1)
-            hp = hits[hr, hc]
-            cnt = np.maximum(hp[:, 2], 1.0)
-            bx, by = hp[:, 0] / cnt, hp[:, 1] / cnt
-            ok = (hp[:, 2] > 0) & ((qx - bx) ** 2 + (qy - by) ** 2 < reject * reject)
-            return ok, qx, qy, bx, by, fieldmap.normal[nr, nc]
+            return self._pairs(fieldmap, e, px, py, reject)
 
         def cost(e) -> float:
             """The objective: truncated point-to-line distances^2 (outliers at the cap) plus the
@@ -638,6 +625,39 @@ class ScanMatcher:
             est, c1 = start, c0
         return est, score(est), c1
 
+    @staticmethod
+    def _pairs(fieldmap: LikelihoodField, e, px, py, reject: float):
+        """(ok, points x, y, their pair's x, y, normals) for the pose e: each point paired with the
+        mean hit point of its nearest occupied cell; pairs over ``reject`` apart not ok."""
+        hits = fieldmap.grid.hits
+        p = fieldmap.pad
+        H, W = fieldmap.coarse.shape
+        inv = 1.0 / fieldmap.res
+        ox, oy = fieldmap.origin
+        c, s = math.cos(e[2]), math.sin(e[2])
+        qx = e[0] + c * px - s * py
+        qy = e[1] + s * px + c * py
+        col = np.minimum(np.maximum(((qx - ox) * inv).astype(np.int64), 0), W - 1)
+        row = np.minimum(np.maximum(((qy - oy) * inv).astype(np.int64), 0), H - 1)
+        nr, nc = fieldmap.near[row, col, 0], fieldmap.near[row, col, 1]
+        hr = np.minimum(np.maximum(nr - p, 0), hits.shape[0] - 1)
+        hc = np.minimum(np.maximum(nc - p, 0), hits.shape[1] - 1)
+        hp = hits[hr, hc]
+        cnt = np.maximum(hp[:, 2], 1.0)
+        bx, by = hp[:, 0] / cnt, hp[:, 1] / cnt
+        ok = (hp[:, 2] > 0) & ((qx - bx) ** 2 + (qy - by) ** 2 < reject * reject)
+        return ok, qx, qy, bx, by, fieldmap.normal[nr, nc]
+
+    def information(self, fieldmap: LikelihoodField, pose, points: np.ndarray) -> tuple[np.ndarray, int]:
+        """The point-to-line ICP's information about ``pose`` (J^T J / sigma^2, the points counted
+        as ``icp_correlation`` to one) and the number of pairs: along a direction no surface faces
+        (a corridor's axis) it is ~0, so a pose graph leaves that direction to the other edges."""
+        cfg = self.cfg
+        ok, qx, qy, _, _, nrm = self._pairs(fieldmap, pose, points[:, 0], points[:, 1], cfg.icp_reject)
+        nx, ny = nrm[ok, 0], nrm[ok, 1]
+        J = np.stack([nx, ny, -nx * (qy[ok] - pose[1]) + ny * (qx[ok] - pose[0])], 1)
+        return J.T @ J / (cfg.icp_sigma ** 2 * cfg.icp_correlation), int(ok.sum())
+
 
 # ---------------------------------------------------------------------------- the mapper
 @dataclass(frozen=True)
@@ -662,6 +682,15 @@ class Timing:
     fields: float = 0.0
 
 
+@dataclass(frozen=True)
+class _Node:
+    """What a key scan keeps for the graph's matches."""
+
+    points: np.ndarray       # matching points (robot frame)
+    odom: tuple[float, float, float]
+    path: float              # m driven when it was taken
+
+
 @dataclass
 class Mapper:
     """Scans + odometry in, the map and the corrected pose out (see the module docstring)."""
@@ -684,6 +713,17 @@ class Mapper:
         self.timing = Timing()
         self.n_matched = 0
         self.n_scans = 0
+        self.graph = PoseGraph()
+        self._nodes: list[_Node] = []
+        self._node_scans: list[list[int]] = []  # per node, its scans' indices in _scans
+        self._scans: list[tuple[int, tuple[float, float, float], np.ndarray, np.ndarray, float]] = []
+        self._path = 0.0  # m driven (the estimates)
+        self._loop_matcher = ScanMatcher(replace(self.cfg, prior_xy=self.cfg.graph.loop_prior_xy,
+                                                 prior_theta=self.cfg.graph.loop_prior_theta))
+        self._pending_loops = 0  # loop edges since the last optimisation
+        self._now_matched = False  # the scan being added matched the map
+        self.n_optimized = 0
+        self.n_rebuilt = 0
 
     def reset(self) -> None:
         self.__post_init__()
@@ -742,6 +782,9 @@ class Mapper:
             self.grid.integrate(est, ranges, angles, range_min)
             self._last_key = est
             self.n_keys += 1
+            if cfg.loop_closure:
+                self._now_matched = bool(m is not None and m.matched)
+                self._graph_step(est, odom, ranges, angles, range_min, moved)
         self.timing.integrate = self.clock() - t2
         self._last_pred = est
         self.n_scans += 1
@@ -751,6 +794,133 @@ class Mapper:
 
     def map(self, crop: bool = True) -> GridMap | None:
         return None if self.grid is None else self.grid.to_grid(crop)
+
+    # --- the back end (services/mapper/graph.py) ------------------------------------------------
+    def _graph_step(self, est, odom, ranges, angles, range_min: float, moved: float) -> None:
+        """A scan that went into the map: a new node when the pose moved far enough since the last
+        one (its sequential edge, every ``loop_every``-th a loop search), and the scan kept against
+        its node for drawing the map again."""
+        gc = self.cfg.graph
+        self._path += moved
+        g = self.graph
+        if not len(g) or self._node_due(est):
+            k = g.add_node(est)
+            self._nodes.append(_Node(self.points(ranges, angles, range_min), tuple(odom), self._path))  # type: ignore[arg-type]
+            self._node_scans.append([])
+            if k > 0:
+                self._sequential_edge(k, est)
+                if k % gc.loop_every == 0 and self._loop_edge(k, est):
+                    self._optimize_if_needed(k)
+        k = len(g) - 1
+        self._scans.append((k, relative(tuple(g.poses[k]), est), np.asarray(ranges, np.float64),
+                            np.asarray(angles), range_min))
+        self._node_scans[k].append(len(self._scans) - 1)
+
+    def _node_due(self, est) -> bool:
+        gc = self.cfg.graph
+        last = self.graph.poses[-1]
+        return (math.hypot(est[0] - last[0], est[1] - last[1]) >= gc.node_distance
+                or abs(wrap(est[2] - last[2])) >= gc.node_angle)
+
+    def _submap(self, nodes: list[int]) -> LikelihoodField:
+        """The likelihood field of the scans of ``nodes`` alone (every scan kept against them, at
+        the nodes' current poses; returns past ``submap_range`` left out)."""
+        X = self.graph.poses
+        g = LogOddsGrid(self.cfg, (float(X[nodes[0], 0]), float(X[nodes[0], 1])))
+        far = self.cfg.graph.submap_range
+        for n in nodes:
+            for i in self._node_scans[n]:
+                _, rel, ranges, angles, range_min = self._scans[i]
+                g.integrate(apply(tuple(X[n]), rel), np.where(ranges <= far, ranges, np.inf), angles, range_min)
+        return LikelihoodField(g)
+
+    def _sequential_edge(self, k: int, est) -> None:
+        """Node k from node k - 1: the whole-map match's increment (which holds to a few mm: it
+        matches against everything mapped), weighed by that match's ICP information plus the
+        odometry's; with no match, the odometry's increment."""
+        gc = self.cfg.graph
+        X = self.graph.poses
+        a, b = self._nodes[k - 1].odom, self._nodes[k].odom
+        std = max(gc.odom_xy * math.hypot(b[0] - a[0], b[1] - a[1]), gc.min_info_std)
+        odom_info = np.diag([1 / std ** 2, 1 / std ** 2, 1 / gc.odom_theta ** 2])
+        if self._now_matched and self._field is not None:
+            info, _ = self.matcher.information(self._field, est, self._nodes[k].points)
+            cov = np.linalg.inv(info + odom_info)
+            self.graph.add_edge(k - 1, k, relative(tuple(X[k - 1]), est), information(cov, gc.min_info_std))
+        else:
+            self.graph.add_edge(k - 1, k, relative(a, b), odom_info)
+
+    def _loop_edge(self, k: int, est, path: float | None = None) -> bool:
+        """Node k against the scans of the nearest old node (over ``loop_min_path`` ago) and its
+        neighbours; the edge only when the match is good and pins every direction."""
+        gc = self.cfg.graph
+        X = self.graph.poses[:k]
+        now = self._path if path is None else path
+        old = np.array([n.path for n in self._nodes[:k]]) <= now - gc.loop_min_path
+        if not old.any():
+            return False
+        d = np.hypot(X[:, 0] - est[0], X[:, 1] - est[1])
+        d[~old] = np.inf
+        j = int(np.argmin(d))
+        if d[j] > gc.loop_radius:
+            return False
+        nodes = [n for n in range(j - gc.loop_submap, j + gc.loop_submap + 1) if 0 <= n < k and old[n]]
+        field_ = self._submap(nodes)
+        m = self._loop_matcher.match(field_, est, self._nodes[k].points)
+        if not m.matched or m.score < gc.loop_min_score:
+            return False
+        if (math.hypot(m.pose[0] - est[0], m.pose[1] - est[1]) > gc.loop_max_jump
+                or abs(wrap(m.pose[2] - est[2])) > gc.loop_max_turn):
+            return False
+        info = self._edge_information(field_, m.pose, k)
+        if 1.0 / math.sqrt(max(np.linalg.eigvalsh(info[:2, :2]).min(), 1e-12)) > gc.loop_max_std:
+            return False  # a direction the old scans do not pin (a corridor's axis)
+        self.graph.add_edge(j, k, relative(tuple(X[j]), m.pose), info * gc.loop_info_scale, loop=True)
+        self._pending_loops += 1
+        return True
+
+    def _edge_information(self, field_: LikelihoodField, pose, k: int) -> np.ndarray:
+        """The match's information (ScanMatcher.information), no std under ``min_info_std``."""
+        info, _ = self.matcher.information(field_, pose, self._nodes[k].points)
+        cov = np.linalg.inv(info + np.eye(3) * 1e-2)  # ~10 m / 10 rad where nothing pins it
+        return information(cov, self.cfg.graph.min_info_std)
+
+    def _optimize_if_needed(self, k: int, force: bool = False) -> None:
+        """Optimise when the newest edges disagree with the poses by ``optimize_residual`` (or when
+        forced with loop edges pending); then draw the map again and move the live pose along."""
+        gc = self.cfg.graph
+        if not self._pending_loops:
+            return
+        e = self.graph.errors()[-3:]
+        if not force and np.hypot(e[:, 0], e[:, 1]).max() < gc.optimize_residual and \
+                np.abs(e[:, 2]).max() < gc.optimize_residual:
+            return
+        before = tuple(self.graph.poses[-1])
+        moved = self.graph.optimize(gc.iterations)
+        self._pending_loops = 0
+        self.n_optimized += 1
+        if moved < 1e-3:
+            return
+        after = tuple(self.graph.poses[-1])
+        self.correction = compose(apply(after, relative(before, (0.0, 0.0, 0.0))), self.correction)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        """The grid drawn again from every scan at its node's optimised pose."""
+        X = self.graph.poses
+        grid = LogOddsGrid(self.cfg, (float(X[0, 0]), float(X[0, 1])))
+        for k, rel, ranges, angles, range_min in self._scans:
+            grid.integrate(apply(tuple(X[k]), rel), ranges, angles, range_min)
+        grid.shape_version = (self.grid.shape_version + 1) if self.grid is not None else 0
+        self.grid = grid
+        self._field = None
+        self.n_rebuilt += 1
+
+    def finalize(self) -> None:
+        """The end of a mapping run: one optimisation over the loop edges still pending (those
+        whose error was too small to trigger one), and the map drawn again."""
+        if self.cfg.loop_closure and len(self.graph):
+            self._optimize_if_needed(len(self.graph) - 1, force=True)
 
 
 # ---------------------------------------------------------------------------- localisation

@@ -236,6 +236,7 @@ class Explorer:
         res.collided_with = self.core.state().collided_with
         res.shielded = self.n_shielded
         res.sim_time = float(odom.stamp)
+        self.mapper.finalize()
         res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
         res.scores = self.scores()
         res.wall_time = time.perf_counter() - t_wall

@@ -1,0 +1,181 @@
+"""The mapper's back end: a pose graph over key scans, with loop closure. Pure (numpy + scipy).
+
+What slam_toolbox and Cartographer do on top of scan-to-map matching, in a few hundred lines:
+
+- **Nodes** are key scans, one each ``node_distance`` driven or ``node_angle`` turned. Every scan
+  keeps its pose relative to the node before it, so when the nodes move, the whole map can be
+  drawn again from every scan at its corrected pose.
+- **Sequential edges** tie each node to the one before it. Their measurement is a match of the
+  node's scan against a *local* submap, the previous ``local_nodes`` nodes' scans only, not the
+  whole map: where the pose has drifted and then the whole-map match snaps back on re-entering an
+  old area, the local match still says how the robot moved, so the snap is not hidden in the chain.
+  (No local match: the odometry's increment, with the odometry's uncertainty.)
+- **Loop edges** tie a node to an old one near it (over ``loop_min_path`` of driving ago): its scan
+  matched against a submap of the old node and its neighbours alone. A match that scores under
+  ``loop_min_score`` or leaves a direction unpinned (its position std over ``loop_max_std``: a
+  corridor's axis) is not used.
+- **Optimisation**: Gauss-Newton on SE(2) (Grisetti et al. 2010, "A tutorial on graph-based SLAM",
+  eqs. 30-35 for the 2-D error and its Jacobians), the first node held fixed, the normal equations
+  sparse (scipy.sparse). The error of an edge (i, j, z) is
+      e = t2v(Z^-1 (X_i^-1 X_j)):  e_xy = R_z^T (R_i^T (t_j - t_i) - t_z),  e_th = th_j - th_i - th_z
+  and each edge weighs its error by its information matrix (the match's inverse covariance).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
+
+Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    node_distance: float = 0.3        # m driven between key scans
+    node_angle: float = math.radians(20.0)  # ... or turned
+    local_nodes: int = 6              # previous nodes whose scans make the sequential edge's submap
+    submap_range: float = 6.0         # m: returns past this stay out of the submaps (small grids, fast fields)
+    loop_radius: float = 1.5          # m: old nodes this near are loop candidates
+    loop_min_path: float = 4.0        # m of driving between a node and a loop candidate
+    loop_submap: int = 3              # the candidate node and this many on each side make its submap
+    loop_every: int = 2               # nodes between loop searches
+    loop_min_score: float = 0.55      # the loop match's mean field value
+    loop_max_std: float = 0.01        # m: the loop match's position std (its weakest direction) must be under this
+    loop_info_scale: float = 1.0      # a loop match's information is worth this share of the ICP's (its score is flat to ~1-2 cm, 0.5 degree)
+    loop_max_jump: float = 0.15       # m: a loop match further than this from the prediction is not trusted
+    loop_max_turn: float = math.radians(4.0)
+    loop_prior_xy: float = 0.15       # m: the loop match's prior round the prediction (weak: the point is to move it)
+    loop_prior_theta: float = math.radians(5.0)
+    odom_xy: float = 0.03             # m per m driven: the odometry increment's std (no local match)
+    odom_theta: float = math.radians(2.0)  # rad per node
+    min_info_std: float = 0.003       # m (and rad): the tightest std an edge may claim
+    optimize_residual: float = 0.01   # m: a loop edge whose error is this big triggers an optimisation
+    iterations: int = 10
+
+
+def _rot(th: np.ndarray) -> np.ndarray:
+    c, s = np.cos(th), np.sin(th)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def relative(a: Pose, b: Pose) -> Pose:
+    """a^-1 b: the pose b in a's frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return c * dx + s * dy, -s * dx + c * dy, math.remainder(b[2] - a[2], 2 * math.pi)
+
+
+def apply(a: Pose, b: Pose) -> Pose:
+    """a b: the pose b (given in a's frame) in a's parent frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.remainder(a[2] + b[2], 2 * math.pi)
+
+
+def information(cov: np.ndarray, floor: float) -> np.ndarray:
+    """The inverse of a 3 x 3 covariance, its stds held at ``floor`` or more (a match is never
+    sure to the millimetre, and a near-singular covariance would pin the graph to one edge)."""
+    c = 0.5 * (np.asarray(cov, np.float64) + np.asarray(cov, np.float64).T)
+    w, v = np.linalg.eigh(c)
+    w = np.maximum(w, floor * floor)
+    return (v / w) @ v.T
+
+
+class PoseGraph:
+    def __init__(self) -> None:
+        self.poses = np.zeros((0, 3))
+        self.ii: list[int] = []
+        self.jj: list[int] = []
+        self.z: list[Pose] = []
+        self.info: list[np.ndarray] = []
+        self.loop: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def add_node(self, pose: Pose) -> int:
+        self.poses = np.vstack([self.poses, np.asarray(pose, np.float64)[None]])
+        return len(self.poses) - 1
+
+    def add_edge(self, i: int, j: int, z: Pose, info: np.ndarray, loop: bool = False) -> None:
+        self.ii.append(i)
+        self.jj.append(j)
+        self.z.append(tuple(float(a) for a in z))  # type: ignore[arg-type]
+        self.info.append(np.asarray(info, np.float64))
+        self.loop.append(loop)
+
+    @property
+    def n_loops(self) -> int:
+        return int(sum(self.loop))
+
+    def errors(self, poses: np.ndarray | None = None) -> np.ndarray:
+        """[m, 3] error of every edge (see the module docstring)."""
+        X = self.poses if poses is None else poses
+        i, j = np.asarray(self.ii, np.int64), np.asarray(self.jj, np.int64)
+        z = np.asarray(self.z, np.float64).reshape(-1, 3)
+        Ri, Rz = _rot(X[i, 2]), _rot(z[:, 2])
+        dt = X[j, :2] - X[i, :2]
+        local = np.einsum("mba,mb->ma", Ri, dt)  # R_i^T (t_j - t_i)
+        exy = np.einsum("mba,mb->ma", Rz, local - z[:, :2])
+        eth = np.remainder(X[j, 2] - X[i, 2] - z[:, 2] + np.pi, 2 * np.pi) - np.pi
+        return np.concatenate([exy, eth[:, None]], 1)
+
+    def chi2(self, poses: np.ndarray | None = None) -> float:
+        if not self.ii:
+            return 0.0
+        e = self.errors(poses)
+        return float(np.einsum("ma,mab,mb->", e, np.asarray(self.info), e))
+
+    def optimize(self, iterations: int = 10, tol: float = 1e-6) -> float:
+        """Gauss-Newton from the current poses, node 0 fixed. Returns the largest move of a node (m)."""
+        n = len(self.poses)
+        if n < 2 or not self.ii:
+            return 0.0
+        X0 = self.poses.copy()
+        i, j = np.asarray(self.ii, np.int64), np.asarray(self.jj, np.int64)
+        z = np.asarray(self.z, np.float64).reshape(-1, 3)
+        om = np.asarray(self.info)
+        Rz_T = np.swapaxes(_rot(z[:, 2]), 1, 2)
+        m = len(i)
+        for _ in range(iterations):
+            X = self.poses
+            e = self.errors()
+            ci, si = np.cos(X[i, 2]), np.sin(X[i, 2])
+            RiT = np.stack([np.stack([ci, si], -1), np.stack([-si, ci], -1)], -2)
+            dRiT = np.stack([np.stack([-si, ci], -1), np.stack([-ci, -si], -1)], -2)  # d(R_i^T)/d th_i
+            dt = X[j, :2] - X[i, :2]
+            A = np.zeros((m, 3, 3))
+            B = np.zeros((m, 3, 3))
+            A[:, :2, :2] = -Rz_T @ RiT
+            A[:, :2, 2] = np.einsum("mab,mb->ma", Rz_T @ dRiT, dt)
+            A[:, 2, 2] = -1.0
+            B[:, :2, :2] = Rz_T @ RiT
+            B[:, 2, 2] = 1.0
+            # H blocks and b per edge: H_ii = A^T O A, H_ij = A^T O B, H_jj = B^T O B
+            AtO, BtO = np.swapaxes(A, 1, 2) @ om, np.swapaxes(B, 1, 2) @ om
+            blocks = [(i, i, AtO @ A), (i, j, AtO @ B), (j, i, BtO @ A), (j, j, BtO @ B)]
+            rows, cols, vals = [], [], []
+            r3 = np.arange(3)
+            for a, b, blk in blocks:
+                rr = (3 * a)[:, None, None] + r3[None, :, None]
+                cc = (3 * b)[:, None, None] + r3[None, None, :]
+                rows.append(np.broadcast_to(rr, blk.shape).ravel())
+                cols.append(np.broadcast_to(cc, blk.shape).ravel())
+                vals.append(blk.ravel())
+            H = sparse.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                                  shape=(3 * n, 3 * n)).tocsr()
+            g = np.zeros(3 * n)
+            np.add.at(g, (3 * i[:, None] + r3).ravel(), np.einsum("mab,mb->ma", AtO, e).ravel())
+            np.add.at(g, (3 * j[:, None] + r3).ravel(), np.einsum("mab,mb->ma", BtO, e).ravel())
+            # node 0 held fixed: solve for the others only
+            dx = np.zeros(3 * n)
+            dx[3:] = spsolve(H[3:, 3:].tocsc(), -g[3:])
+            step = dx.reshape(n, 3)
+            self.poses = X + step
+            self.poses[:, 2] = np.remainder(self.poses[:, 2] + np.pi, 2 * np.pi) - np.pi
+            if np.abs(step).max() < tol:
+                break
+        return float(np.hypot(*(self.poses[:, :2] - X0[:, :2]).T).max())
