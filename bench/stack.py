@@ -9,7 +9,8 @@
    alternating with the tree before the work, 4bfad5e, on a 2-core machine at load 5-7): raw p50
    156-179 us; scan_to_cmd_vel p50 498-669 us, ratio 3.2 / 3.6 / 4.2 (median 3.6), against
    1082-3679 us, ratio 6.5 / 19.9 / 23.2 before. Short of 2x: the controller's own path is ~210 us
-   per scan in-process (bench/controller_path.py), more than a raw round trip.
+   per scan in-process (bench/controller_path.py), more than a raw round trip; bench/stack_path.py
+   stamps the live path stage by stage (the controller's work after a wake is ~220 us).
 2. Episode wall time: the same episodes in-process (NavStack) and distributed in lockstep
    (DistributedStack, real processes). Target: distributed <= 3x in-process.
 """

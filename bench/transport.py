@@ -46,6 +46,12 @@ priority INTERACTIVE_HIGH vs DATA / trip        within noise    (raw_express_onl
 Per round trip (p50, x raw_zenoh): helpers_raw_mode (hand-off only, no codec) 1.34-1.38 before,
 1.04-1.17 after; typed_helpers 2.04-2.14 before, 1.6-2.0 after. What is left is the codec: two
 encodes and two decodes per round trip, ~60-80 us cold here, against a raw round trip of ~200 us.
+
+bench/transport_path.py stamps each stage of the live round trip in both processes and reads every
+thread's CPU per trip: the codec costs 3-5x its back-to-back figure above when it runs as a message
+meets it (after a thread wake): encode 7-9 us, decode 17-19 us, ~50-57 us for the four; the rest of
+the gap (~15-35 us) is zenoh's own threads and put using more CPU after them (tx +7, rx +3 us per
+process and trip); the extra wall time equals the extra CPU, and no thread waits for the GIL.
 """
 
 from __future__ import annotations
