@@ -5,7 +5,9 @@ The scans are a real exploration's: ``agv map``'s loop runs for --seconds of sim
 kept; a fresh mapper then replays them, timed with the process's CPU clock (one thread: BLAS and
 OpenMP are held to one before numpy loads). "match" is everything before the scan goes into the map
 (the likelihood field's catch-up with the map, at most every MapperConfig.field_every scans, the
-branch and bound, the ICP refinement, the covariance); "update" is the log-odds update of the grid.
+branch and bound, the ICP refinement, the covariance); "update" is the log-odds update of the grid; "graph" the back end's share (services/mapper/graph.py:
+a key scan's node and edges, every other node a loop search, and now and then an optimisation with
+the map drawn again from every scan, the slow scans).
 
     .venv/bin/python bench/mapper.py [--world arena] [--seconds 120] [--seed 0]
 
@@ -65,7 +67,7 @@ def replay(inputs: list) -> dict:
     from services.mapper.core import Mapper
 
     mp = Mapper()
-    match, integ, total = [], [], []
+    match, integ, graph, total = [], [], [], []
     clock = time.process_time
     for stamp, odom, ranges, angles, range_min in inputs:
         t0 = clock()
@@ -78,9 +80,12 @@ def replay(inputs: list) -> dict:
         mp.update(stamp, odom, ranges, angles, range_min)
         match.append(mp.timing.match * 1e3)
         integ.append(mp.timing.integrate * 1e3)
+        graph.append(mp.timing.graph * 1e3)
     h, w = mp.grid.shape if mp.grid is not None else (0, 0)
     return {"scans": len(inputs), "grid_cells": int(h * w), "matched_share": round(mp.n_matched / max(mp.n_scans, 1), 4),
-            "per_scan_cpu": stats(total), "map_update": stats(integ), "scan_match": stats(match)}
+            "per_scan_cpu": stats(total), "map_update": stats(integ), "scan_match": stats(match),
+            "graph": stats(graph) | {"nodes": len(mp.graph), "loop_edges": mp.graph.n_loops,
+                                     "optimisations": mp.n_optimized, "redraws": mp.n_rebuilt}}
 
 
 def main() -> None:

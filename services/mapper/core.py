@@ -680,6 +680,7 @@ class Timing:
     match: float = 0.0
     integrate: float = 0.0
     fields: float = 0.0
+    graph: float = 0.0  # the back end: a node, its edges, a loop search, an optimisation and redraw
 
 
 @dataclass(frozen=True)
@@ -775,6 +776,7 @@ class Mapper:
             est, cov = pred, base + np.diag([g * g, g * g, g * g])
         self.correction = compose(est, inverse(odom))
         lk = self._last_key
+        keyed = False
         if (lk is None or math.hypot(est[0] - lk[0], est[1] - lk[1]) >= cfg.key_distance
                 or abs(wrap(est[2] - lk[2])) >= cfg.key_angle):
             # a key scan: into the map. Between key scans the map stays as it is, so small errors of
@@ -782,10 +784,13 @@ class Mapper:
             self.grid.integrate(est, ranges, angles, range_min)
             self._last_key = est
             self.n_keys += 1
-            if cfg.loop_closure:
-                self._now_matched = bool(m is not None and m.matched)
-                self._graph_step(est, odom, ranges, angles, range_min, moved)
-        self.timing.integrate = self.clock() - t2
+            keyed = True
+        t3 = self.clock()
+        self.timing.integrate = t3 - t2
+        if cfg.loop_closure and keyed:
+            self._now_matched = bool(m is not None and m.matched)
+            self._graph_step(est, odom, ranges, angles, range_min, moved)
+        self.timing.graph = self.clock() - t3
         self._last_pred = est
         self.n_scans += 1
         self.last = Estimate(stamp, est[0], est[1], est[2], np.asarray(cov, np.float64),
