@@ -198,3 +198,12 @@ def test_compiled_encoder_takes_numpy_scalars_and_unusual_arrays_as_the_generic_
         assert pack(codec.to_map(msg)) == pack(codec._to_map_generic(msg))
         assert codec.decode(codec.encode(msg), type(msg)) == codec.decode(pack(codec._to_map_generic(msg)), type(msg))
         assert codec.encode(msg) == pack(codec._to_map_generic(msg))
+
+
+def test_an_encode_that_fails_leaves_nothing_behind_for_the_next():
+    # encode keeps one msgpack Packer per thread: a failed pack must not leak into the next payload
+    good = m.Twist(1.0, 0.1, 0.2, 3, "pid")
+    for bad in (m.Twist(1.0, 0.1, 0.2, 2**70, "pid"), m.Goal(1.0, "g\ud800", 0.0, 0.0)):
+        with pytest.raises((OverflowError, UnicodeEncodeError)):
+            codec.encode(bad)
+        assert codec.encode(good) == pack(codec._to_map_generic(good))
