@@ -7,7 +7,7 @@ OpenMP are held to one before numpy loads). "match" is everything before the sca
 (the likelihood field's catch-up with the map, at most every MapperConfig.field_every scans, the
 branch and bound, the ICP refinement, the covariance); "update" is the log-odds update of the grid; "graph" the back end's share (services/mapper/graph.py:
 a key scan's node and edges, every other node a loop search, and now and then an optimisation with
-the map drawn again from every scan, the slow scans).
+the map drawn again from every scan, the slow scans; ``finalize_ms``: agv map's last step).
 
     .venv/bin/python bench/mapper.py [--world arena] [--seconds 120] [--seed 0]
 
@@ -81,11 +81,15 @@ def replay(inputs: list) -> dict:
         match.append(mp.timing.match * 1e3)
         integ.append(mp.timing.integrate * 1e3)
         graph.append(mp.timing.graph * 1e3)
+    t0 = time.thread_time()
+    mp.finalize()  # agv map's last step: the loop-closing optimisation and the redraw, where the loops disagree
+    finalize_ms = (time.thread_time() - t0) * 1e3
     h, w = mp.grid.shape if mp.grid is not None else (0, 0)
     return {"scans": len(inputs), "grid_cells": int(h * w), "matched_share": round(mp.n_matched / max(mp.n_scans, 1), 4),
             "per_scan_cpu": stats(total), "map_update": stats(integ), "scan_match": stats(match),
             "graph": stats(graph) | {"nodes": len(mp.graph), "loop_edges": mp.graph.n_loops,
-                                     "optimisations": mp.n_optimized, "redraws": mp.n_rebuilt}}
+                                     "optimisations": mp.n_optimized, "redraws": mp.n_rebuilt,
+                                     "finalize_ms": round(finalize_ms, 1)}}
 
 
 def main() -> None:

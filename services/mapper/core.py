@@ -38,6 +38,12 @@ prediction's value instead of drifting with the map's quantisation.
 **Drift correction**: the mapper keeps the correction T (map <- odom); the prediction for a scan is
 T * odom, the match turns it into the estimate E, and T becomes E * odom^-1, so the odometry's drift
 is taken out at every matched scan and the estimate between scans follows the odometry.
+
+**Loop closure** (``loop_closure``, services/mapper/graph.py): every key scan is a node of a pose
+graph, tied to the one before by this match's increment and to old nodes in sight by matches
+against their scans alone; ``finalize`` optimises the graph and draws the map again from every scan
+at its node's corrected pose. The live pose is this module's (the graph corrects the map after the
+fact, unless ``GraphConfig.online``).
 """
 
 from __future__ import annotations
@@ -814,7 +820,7 @@ class Mapper:
             self._node_scans.append([])
             if k > 0:
                 self._sequential_edge(k, est)
-                if k % gc.loop_every == 0 and self._loop_edge(k, est):
+                if k % gc.loop_every == 0 and self._loop_edge(k, est) and gc.online:
                     self._optimize_if_needed(k)
         k = len(g) - 1
         self._scans.append((k, relative(tuple(g.poses[k]), est), np.asarray(ranges, np.float64),
@@ -866,8 +872,15 @@ class Mapper:
             return False
         d = np.hypot(X[:, 0] - est[0], X[:, 1] - est[1])
         d[~old] = np.inf
-        j = int(np.argmin(d))
-        if d[j] > gc.loop_radius:
+        # the nearest old node in sight: one behind a wall saw that wall's other face, and a
+        # likelihood field cannot tell faces apart (the match would slide by the wall's thickness)
+        for j in np.argsort(d)[:gc.loop_candidates]:
+            j = int(j)
+            if d[j] > gc.loop_radius:
+                return False
+            if self._in_sight(tuple(X[j]), est):
+                break
+        else:
             return False
         nodes = [n for n in range(j - gc.loop_submap, j + gc.loop_submap + 1) if 0 <= n < k and old[n]]
         field_ = self._submap(nodes)
@@ -884,24 +897,41 @@ class Mapper:
         self._pending_loops += 1
         return True
 
+    def _in_sight(self, a, b) -> bool:
+        """No occupied cell of the map on the segment between the positions a and b."""
+        g = self.grid
+        assert g is not None
+        res = self.cfg.resolution
+        r, c = trace_cells([(a[1] - g.origin[1]) / res], [(a[0] - g.origin[0]) / res],
+                           [(b[1] - g.origin[1]) / res], [(b[0] - g.origin[0]) / res])
+        ok = (r >= 0) & (r < g.shape[0]) & (c >= 0) & (c < g.shape[1])
+        return not bool(g.occupied()[r[ok], c[ok]].any())
+
     def _edge_information(self, field_: LikelihoodField, pose, k: int) -> np.ndarray:
         """The match's information (ScanMatcher.information), no std under ``min_info_std``."""
         info, _ = self.matcher.information(field_, pose, self._nodes[k].points)
         cov = np.linalg.inv(info + np.eye(3) * 1e-2)  # ~10 m / 10 rad where nothing pins it
         return information(cov, self.cfg.graph.min_info_std)
 
-    def _optimize_if_needed(self, k: int, force: bool = False) -> None:
-        """Optimise when the newest edges disagree with the poses by ``optimize_residual`` (or when
-        forced with loop edges pending); then draw the map again and move the live pose along."""
+    def _optimize_if_needed(self, k: int, final: bool = False) -> None:
+        """Optimise when loop edges disagree with the poses: online, the newest edges by
+        ``optimize_residual``; at the end (``final``), any loop edge by ``final_residual`` (where
+        every loop agrees with the poses to a few mm, the match tracked the site and an
+        optimisation would only add the loop matches' own noise to the map). Then draw the map
+        again and move the live pose along."""
         gc = self.cfg.graph
         if not self._pending_loops:
             return
-        e = self.graph.errors()[-3:]
-        if not force and np.hypot(e[:, 0], e[:, 1]).max() < gc.optimize_residual and \
-                np.abs(e[:, 2]).max() < gc.optimize_residual:
+        e = self.graph.errors()
+        if final:
+            e = e[np.asarray(self.graph.loop, bool)]
+            limit = gc.final_residual
+        else:
+            e, limit = e[-3:], gc.optimize_residual
+        if np.hypot(e[:, 0], e[:, 1]).max() < limit and np.abs(e[:, 2]).max() < limit:
             return
         before = tuple(self.graph.poses[-1])
-        moved = self.graph.optimize(gc.iterations)
+        moved = self.graph.optimize(gc.iterations, robust=gc.robust_phi)
         self._pending_loops = 0
         self.n_optimized += 1
         if moved < 1e-3:
@@ -925,7 +955,7 @@ class Mapper:
         """The end of a mapping run: one optimisation over the loop edges still pending (those
         whose error was too small to trigger one), and the map drawn again."""
         if self.cfg.loop_closure and len(self.graph):
-            self._optimize_if_needed(len(self.graph) - 1, force=True)
+            self._optimize_if_needed(len(self.graph) - 1, final=True)
 
 
 # ---------------------------------------------------------------------------- localisation

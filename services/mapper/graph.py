@@ -5,20 +5,30 @@ What slam_toolbox and Cartographer do on top of scan-to-map matching, in a few h
 - **Nodes** are key scans, one each ``node_distance`` driven or ``node_angle`` turned. Every scan
   keeps its pose relative to the node before it, so when the nodes move, the whole map can be
   drawn again from every scan at its corrected pose.
-- **Sequential edges** tie each node to the one before it. Their measurement is a match of the
-  node's scan against a *local* submap, the previous ``local_nodes`` nodes' scans only, not the
-  whole map: where the pose has drifted and then the whole-map match snaps back on re-entering an
-  old area, the local match still says how the robot moved, so the snap is not hidden in the chain.
-  (No local match: the odometry's increment, with the odometry's uncertainty.)
-- **Loop edges** tie a node to an old one near it (over ``loop_min_path`` of driving ago): its scan
-  matched against a submap of the old node and its neighbours alone. A match that scores under
-  ``loop_min_score`` or leaves a direction unpinned (its position std over ``loop_max_std``: a
-  corridor's axis) is not used.
+- **Sequential edges** tie each node to the one before it: the increment of the mapper's own
+  whole-map match (good to a few mm from one node to the next), weighed by that match's point-to-
+  line information plus the odometry's, so a direction no surface pins (a corridor's axis) is left
+  to the odometry. (No match: the odometry's increment, with the odometry's uncertainty.)
+- **Loop edges** tie a node to an old one near it (over ``loop_min_path`` of driving ago) and in
+  sight of it (no mapped wall between them: one behind a wall saw that wall's other face, and a
+  likelihood field cannot tell the faces apart, so the match would slide by the wall's
+  thickness): its scan matched against the scans of the old node and its neighbours alone. A match
+  that scores under ``loop_min_score``, lands over ``loop_max_jump`` / ``loop_max_turn`` from the
+  prediction or leaves a direction unpinned (its weakest position std over ``loop_max_std``) is
+  not used.
 - **Optimisation**: Gauss-Newton on SE(2) (Grisetti et al. 2010, "A tutorial on graph-based SLAM",
   eqs. 30-35 for the 2-D error and its Jacobians), the first node held fixed, the normal equations
   sparse (scipy.sparse). The error of an edge (i, j, z) is
       e = t2v(Z^-1 (X_i^-1 X_j)):  e_xy = R_z^T (R_i^T (t_j - t_i) - t_z),  e_th = th_j - th_i - th_z
-  and each edge weighs its error by its information matrix (the match's inverse covariance).
+  and each edge weighs its error by its information matrix; in the second half of the iterations
+  the loop edges are also weighed by dynamic covariance scaling (Agarwal et al. 2013), so a loop the
+  others disagree with fades. By default it runs once, at the end of a mapping run
+  (``Mapper.finalize``), and only when some loop edge disagrees with the poses by
+  ``final_residual``: where every loop agrees to a few mm the match tracked the site, and an
+  optimisation would only add the loop matches' own noise (1-2 cm, 0.5 degree at worst) to the map.
+  ``online`` optimises during the run too, whenever a new loop edge disagrees by
+  ``optimize_residual``; on the recorded explorations of issue 17 that did no better, and it moved
+  the live pose by centimetres at a time.
 """
 
 from __future__ import annotations
@@ -41,20 +51,24 @@ class GraphConfig:
     submap_range: float = 6.0         # m: returns past this stay out of the submaps (small grids, fast fields)
     loop_radius: float = 1.5          # m: old nodes this near are loop candidates
     loop_min_path: float = 4.0        # m of driving between a node and a loop candidate
+    loop_candidates: int = 5          # the nearest old nodes tried, the first one in sight taken
     loop_submap: int = 3              # the candidate node and this many on each side make its submap
-    loop_every: int = 2               # nodes between loop searches
+    loop_every: int = 1               # nodes between loop searches
     loop_min_score: float = 0.55      # the loop match's mean field value
     loop_max_std: float = 0.01        # m: the loop match's position std (its weakest direction) must be under this
     loop_info_scale: float = 1.0      # a loop match's information is worth this share of the ICP's (its score is flat to ~1-2 cm, 0.5 degree)
     loop_max_jump: float = 0.15       # m: a loop match further than this from the prediction is not trusted
-    loop_max_turn: float = math.radians(4.0)
+    loop_max_turn: float = math.radians(0.6)  # the whole-map match holds the heading to a few tenths of a degree; a loop that turns it more is a poor match
     loop_prior_xy: float = 0.15       # m: the loop match's prior round the prediction (weak: the point is to move it)
     loop_prior_theta: float = math.radians(5.0)
     odom_xy: float = 0.03             # m per m driven: the odometry increment's std (no local match)
     odom_theta: float = math.radians(2.0)  # rad per node
     min_info_std: float = 0.003       # m (and rad): the tightest std an edge may claim
-    optimize_residual: float = 0.01   # m: a loop edge whose error is this big triggers an optimisation
-    iterations: int = 10
+    online: bool = False              # optimise (and redraw) during the run too, not only at the end (Mapper.finalize)
+    final_residual: float = 0.02      # m (and rad): at the end, optimise only when a loop edge disagrees this much
+    optimize_residual: float = 0.01   # m: online, a loop edge whose error is this big triggers an optimisation
+    iterations: int = 20
+    robust_phi: float = 1.0           # dynamic covariance scaling of the loop edges (0: off)
 
 
 def _rot(th: np.ndarray) -> np.ndarray:
@@ -129,20 +143,41 @@ class PoseGraph:
         e = self.errors(poses)
         return float(np.einsum("ma,mab,mb->", e, np.asarray(self.info), e))
 
-    def optimize(self, iterations: int = 10, tol: float = 1e-6) -> float:
-        """Gauss-Newton from the current poses, node 0 fixed. Returns the largest move of a node (m)."""
+    def loop_weights(self, phi: float, poses: np.ndarray | None = None) -> np.ndarray:
+        """Dynamic covariance scaling (Agarwal et al. 2013, eq. 14) of each edge: a loop edge with
+        chi^2 = e^T O e over ``phi`` counts with s^2, s = min(1, 2 phi / (phi + chi^2)), so a loop
+        the other loops and the chain disagree with fades instead of bending the graph; the
+        sequential edges keep their full weight (1)."""
+        w = np.ones(len(self.ii))
+        if phi <= 0 or not self.ii:
+            return w
+        e = self.errors(poses)
+        chi = np.einsum("ma,mab,mb->m", e, np.asarray(self.info), e)
+        s = np.minimum(1.0, 2 * phi / (phi + chi))
+        loop = np.asarray(self.loop, bool)
+        w[loop] = s[loop] ** 2
+        return w
+
+    def optimize(self, iterations: int = 10, tol: float = 1e-6, robust: float = 0.0) -> float:
+        """Gauss-Newton from the current poses, node 0 fixed (``robust`` > 0: the loop edges
+        weighed by dynamic covariance scaling with phi = robust, anew each iteration). Returns the
+        largest move of a node (m)."""
         n = len(self.poses)
         if n < 2 or not self.ii:
             return 0.0
         X0 = self.poses.copy()
         i, j = np.asarray(self.ii, np.int64), np.asarray(self.jj, np.int64)
         z = np.asarray(self.z, np.float64).reshape(-1, 3)
-        om = np.asarray(self.info)
+        om0 = np.asarray(self.info)
         Rz_T = np.swapaxes(_rot(z[:, 2]), 1, 2)
         m = len(i)
-        for _ in range(iterations):
+        for it in range(iterations):
             X = self.poses
             e = self.errors()
+            # the robust weights from the second half on: from the chain's poses the good loops of a
+            # drifted stretch look like the outliers; from the plain least-squares solution the
+            # loops that disagree with the others do
+            om = om0 * self.loop_weights(robust if it >= iterations // 2 else 0.0)[:, None, None]
             ci, si = np.cos(X[i, 2]), np.sin(X[i, 2])
             RiT = np.stack([np.stack([ci, si], -1), np.stack([-si, ci], -1)], -2)
             dRiT = np.stack([np.stack([-si, ci], -1), np.stack([-ci, -si], -1)], -2)  # d(R_i^T)/d th_i
@@ -176,6 +211,6 @@ class PoseGraph:
             step = dx.reshape(n, 3)
             self.poses = X + step
             self.poses[:, 2] = np.remainder(self.poses[:, 2] + np.pi, 2 * np.pi) - np.pi
-            if np.abs(step).max() < tol:
+            if np.abs(step).max() < tol and (robust <= 0 or it >= iterations // 2):
                 break
         return float(np.hypot(*(self.poses[:, :2] - X0[:, :2]).T).max())

@@ -89,6 +89,8 @@ def register(app: typer.Typer) -> None:
             "world": world, "outcome": res.outcome, "collided_with": res.collided_with,
             "collision_speed": round(res.collision_speed, 3), "shield_overrides": res.shielded, "iou": round(res.scores.iou, 4),
             "iou_all_cells": round(res.scores.iou_all, 4), "explored": round(res.scores.explored, 4),
+            "iou_before_loop_closure": round(res.scores_before_loops.iou, 4) if res.scores_before_loops else None,
+            "pose_graph_nodes": res.nodes, "loop_edges": res.loop_edges,
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),
             "pose_error_p95_m": round(float(_pct(res.pose_errors, 95)), 4),

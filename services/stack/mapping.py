@@ -75,6 +75,9 @@ class ExploreResult:
     heading_errors: list[float] = field(default_factory=list)                # rad, per scan
     update_ms: list[float] = field(default_factory=list)
     match_ms: list[float] = field(default_factory=list)
+    scores_before_loops: MapScores | None = None  # the map before the final loop-closing optimisation
+    nodes: int = 0                  # the pose graph's key scans
+    loop_edges: int = 0
 
 
 Progress = Callable[[float, float, MapScores | None], None]  # (sim time, max time, scores now)
@@ -236,7 +239,9 @@ class Explorer:
         res.collided_with = self.core.state().collided_with
         res.shielded = self.n_shielded
         res.sim_time = float(odom.stamp)
+        res.scores_before_loops = self.scores()
         self.mapper.finalize()
+        res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
         res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
         res.scores = self.scores()
         res.wall_time = time.perf_counter() - t_wall

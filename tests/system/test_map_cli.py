@@ -58,6 +58,8 @@ def test_agv_map_end_to_end(tmp_path):
     f = json.loads(figures.read_text())
     assert f["outcome"] == "done"
     assert f["iou"] >= 0.85 and f["explored"] >= 0.95
+    # the pose graph ran: key scans, and the map before its final optimisation kept for comparison
+    assert f["pose_graph_nodes"] > 5 and f["loop_edges"] >= 0 and 0.0 <= f["iou_before_loop_closure"] <= 1.0
     assert f["odom_noise"] == [0.02, 0.5] and f["lidar_noise"]
     grid = load_map_server(out)
     assert (tmp_path / "site.pgm").exists() and (tmp_path / "site.png").stat().st_size > 10_000

@@ -165,20 +165,24 @@ def test_every_scan_is_kept_against_a_node_and_redrawing_at_the_same_poses_gives
 
 def test_a_loop_match_against_old_scans_recovers_a_known_offset() -> None:
     """After one lap, the current scan matched against the first lap's scans alone: a pose put
-    5 cm / 1 degree off comes back within 1 cm, and the edge measures the true relative pose."""
+    5 cm / 0.4 degree off comes back within 1 cm, and the edge measures the true relative pose; a
+    loop that would turn the heading by more than loop_max_turn is refused."""
     cfg = replace(MapperConfig(), graph=replace(MapperConfig().graph, loop_min_path=2.0))
     mp = Mapper(cfg)
     truth = _drive(mp, 300)
     k = len(mp.graph) - 1
     t_k = truth[mp._node_scans[k][0]]  # the node's own scan (every scan goes into the map here)
-    off = (t_k[0] + 0.05, t_k[1] - 0.03, t_k[2] + math.radians(1.0))
+    off = (t_k[0] + 0.05, t_k[1] - 0.03, t_k[2] + math.radians(0.4))
     n_loops = mp.graph.n_loops
     assert mp._loop_edge(k, off)
     assert mp.graph.n_loops == n_loops + 1
     j, z = mp.graph.ii[-1], mp.graph.z[-1]
     got = apply(tuple(mp.graph.poses[j]), z)
     assert math.hypot(got[0] - t_k[0], got[1] - t_k[1]) < 0.01
-    assert abs(math.remainder(got[2] - t_k[2], 2 * math.pi)) < math.radians(0.5)
+    assert abs(math.remainder(got[2] - t_k[2], 2 * math.pi)) < math.radians(0.2)
+    turned = (t_k[0], t_k[1], t_k[2] + math.radians(1.5))
+    assert not mp._loop_edge(k, turned)
+    assert mp.graph.n_loops == n_loops + 1
 
 
 def test_loop_closure_keeps_the_mapper_on_the_truth_and_off_is_the_old_mapper() -> None:
@@ -191,3 +195,12 @@ def test_loop_closure_keeps_the_mapper_on_the_truth_and_off_is_the_old_mapper() 
     assert math.hypot(on.last.x - truth[-1][0], on.last.y - truth[-1][1]) < 0.05
     # the graph's nodes lie on the truth (the loop edges of the second lap agree with the first)
     assert on.graph.n_loops > 0
+
+
+def test_an_old_node_behind_a_mapped_wall_is_not_in_sight() -> None:
+    """A loop candidate behind a wall saw the wall's other face: the segment test refuses it."""
+    mp = Mapper()
+    _drive(mp, 200)  # the circle below the box (0.5, 0.4) - (1.3, 1.0) maps its lower face
+    assert mp._in_sight((0.9, 0.0, 0.0), (0.9, 0.3, 0.0))
+    assert not mp._in_sight((0.9, 0.0, 0.0), (0.9, 0.7, 0.0))  # through the box's face at y = 0.4
+    assert not mp._in_sight((0.0, 0.0, 0.0), (3.5, 0.0, 0.0))  # through the room's wall at x = 3
