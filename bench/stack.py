@@ -49,13 +49,29 @@ def raw_echo(endpoint: str, ns: str, reply_size: int, ready) -> None:
         pub.put(reply)
 
 
+def sim_side(s, keys):
+    """The sim's publishers for a controller under test (odometry, scans), once the controller
+    subscribes, with a straight 100 m path sent so that it drives."""
+    from common import messages as m
+    from common.transport import Publisher, QoS
+
+    odom = Publisher(s, keys.odom, m.Odometry, QoS.SENSOR)
+    scans = Publisher(s, keys.laser_scan, m.LaserScan, QoS.SENSOR)
+    path = Publisher(s, keys.waypoints, m.Path, QoS.COMMAND)
+    assert scans.wait_matched(60) and path.wait_matched(60)
+    time.sleep(0.5)
+    path.put(m.Path(0.0, "bench", "bench", "ok", np.array([[0.0, 0.0], [100.0, 0.0]], np.float32)))
+    time.sleep(0.3)
+    return odom, scans
+
+
 def control_latency(n: int, algo: str, warmup: int = 100, block: int = 50) -> dict:
     import zenoh
 
     from common import codec
     from common import messages as m
     from common.keys import Keys
-    from common.transport import Publisher, QoS, Subscriber, ZenohOptions, open_session
+    from common.transport import QoS, Subscriber, ZenohOptions, open_session
 
     endpoint = _free_endpoint()
     ns = f"bst{uuid.uuid4().hex[:6]}"
@@ -99,13 +115,7 @@ def control_latency(n: int, algo: str, warmup: int = 100, block: int = 50) -> di
             got.set()
 
     Subscriber(s, keys.cmd_vel, m.Twist, on_twist, QoS.COMMAND)
-    odom = Publisher(s, keys.odom, m.Odometry, QoS.SENSOR)
-    scans = Publisher(s, keys.laser_scan, m.LaserScan, QoS.SENSOR)
-    path = Publisher(s, keys.waypoints, m.Path, QoS.COMMAND)
-    assert scans.wait_matched(60) and path.wait_matched(60)
-    time.sleep(0.5)
-    path.put(m.Path(0.0, "bench", "bench", "ok", np.array([[0.0, 0.0], [100.0, 0.0]], np.float32)))
-    time.sleep(0.3)
+    odom, scans = sim_side(s, keys)
 
     def raw_once() -> float:
         t0 = time.perf_counter()

@@ -42,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from bench._util import emit  # noqa: E402
+from bench.stack import sim_side  # noqa: E402
 from bench.transport import _free_endpoint  # noqa: E402
 
 ns = time.perf_counter_ns
@@ -110,7 +111,7 @@ def _controller(endpoint: str, prefix: str, ready, stop, out: str) -> None:
 def main() -> None:
     from common import messages as m
     from common.keys import Keys
-    from common.transport import Publisher, QoS, Subscriber, ZenohOptions, open_session
+    from common.transport import QoS, Subscriber, ZenohOptions, open_session
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1000)
@@ -144,13 +145,7 @@ def main() -> None:
         t_dec[0] = ns()
         return dec(payload)
     tsub._decode = decode
-    odom = Publisher(s, keys.odom, m.Odometry, QoS.SENSOR)
-    scans = Publisher(s, keys.laser_scan, m.LaserScan, QoS.SENSOR)
-    path = Publisher(s, keys.waypoints, m.Path, QoS.COMMAND)
-    assert scans.wait_matched(60) and path.wait_matched(60)
-    time.sleep(0.5)
-    path.put(m.Path(0.0, "bench", "bench", "ok", np.array([[0.0, 0.0], [100.0, 0.0]], np.float32)))
-    time.sleep(0.3)
+    odom, scans = sim_side(s, keys)
     for i in range(a.n + a.warmup):
         t = 0.1 * (i + 1)
         odom.put(m.Odometry(t, 0.03 * i, 0.0, 0.0, 0.3, 0.0))
