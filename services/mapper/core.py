@@ -728,7 +728,6 @@ class Mapper:
         self._loop_matcher = ScanMatcher(replace(self.cfg, prior_xy=self.cfg.graph.loop_prior_xy,
                                                  prior_theta=self.cfg.graph.loop_prior_theta))
         self._pending_loops = 0  # loop edges since the last optimisation
-        self._now_matched = False  # the scan being added matched the map
         self.n_optimized = 0
         self.n_rebuilt = 0
 
@@ -754,6 +753,7 @@ class Mapper:
         moved = math.hypot(pred[0] - self._last_pred[0], pred[1] - self._last_pred[1]) if self._last_pred else 0.0
         t0 = self.clock()
         m: Match | None = None
+        pts: np.ndarray | None = None
         if self.match_scans and self.grid.updates > 0:
             self._since_field += 1
             if self._field is None or self._field.shape_version != self.grid.shape_version:
@@ -765,7 +765,8 @@ class Mapper:
                 self._since_field = 0
             t1 = self.clock()
             self.timing.fields = t1 - t0
-            m = self.matcher.match(self._field, pred, self.points(ranges, angles, range_min))
+            pts = self.points(ranges, angles, range_min)
+            m = self.matcher.match(self._field, pred, pts)
         else:
             self.timing.fields = 0.0
         t2 = self.clock()
@@ -794,8 +795,7 @@ class Mapper:
         t3 = self.clock()
         self.timing.integrate = t3 - t2
         if cfg.loop_closure and keyed:
-            self._now_matched = bool(m is not None and m.matched)
-            self._graph_step(est, odom, ranges, angles, range_min, moved)
+            self._graph_step(est, odom, ranges, angles, range_min, moved, bool(m is not None and m.matched), pts)
         self.timing.graph = self.clock() - t3
         self._last_pred = est
         self.n_scans += 1
@@ -807,7 +807,8 @@ class Mapper:
         return None if self.grid is None else self.grid.to_grid(crop)
 
     # --- the back end (services/mapper/graph.py) ------------------------------------------------
-    def _graph_step(self, est, odom, ranges, angles, range_min: float, moved: float) -> None:
+    def _graph_step(self, est, odom, ranges, angles, range_min: float, moved: float, matched: bool,
+                    pts: np.ndarray | None) -> None:
         """A scan that went into the map: a new node when the pose moved far enough since the last
         one (its sequential edge, every ``loop_every``-th a loop search), and the scan kept against
         its node for drawing the map again."""
@@ -816,12 +817,14 @@ class Mapper:
         g = self.graph
         if not len(g) or self._node_due(est):
             k = g.add_node(est)
-            self._nodes.append(_Node(self.points(ranges, angles, range_min), tuple(odom), self._path))  # type: ignore[arg-type]
+            if pts is None:
+                pts = self.points(ranges, angles, range_min)
+            self._nodes.append(_Node(pts, tuple(odom), self._path))  # type: ignore[arg-type]
             self._node_scans.append([])
             if k > 0:
-                self._sequential_edge(k, est)
+                self._sequential_edge(k, est, matched)
                 if k % gc.loop_every == 0 and self._loop_edge(k, est) and gc.online:
-                    self._optimize_if_needed(k)
+                    self._optimize_if_needed()
         k = len(g) - 1
         self._scans.append((k, relative(tuple(g.poses[k]), est), np.asarray(ranges, np.float64),
                             np.asarray(angles), range_min))
@@ -845,7 +848,7 @@ class Mapper:
                 g.integrate(apply(tuple(X[n]), rel), np.where(ranges <= far, ranges, np.inf), angles, range_min)
         return LikelihoodField(g)
 
-    def _sequential_edge(self, k: int, est) -> None:
+    def _sequential_edge(self, k: int, est, matched: bool) -> None:
         """Node k from node k - 1: the whole-map match's increment (which holds to a few mm: it
         matches against everything mapped), weighed by that match's ICP information plus the
         odometry's; with no match, the odometry's increment."""
@@ -854,7 +857,7 @@ class Mapper:
         a, b = self._nodes[k - 1].odom, self._nodes[k].odom
         std = max(gc.odom_xy * math.hypot(b[0] - a[0], b[1] - a[1]), gc.min_info_std)
         odom_info = np.diag([1 / std ** 2, 1 / std ** 2, 1 / gc.odom_theta ** 2])
-        if self._now_matched and self._field is not None:
+        if matched and self._field is not None:
             info, _ = self.matcher.information(self._field, est, self._nodes[k].points)
             cov = np.linalg.inv(info + odom_info)
             self.graph.add_edge(k - 1, k, relative(tuple(X[k - 1]), est), information(cov, gc.min_info_std))
@@ -905,7 +908,7 @@ class Mapper:
         r, c = trace_cells([(a[1] - g.origin[1]) / res], [(a[0] - g.origin[0]) / res],
                            [(b[1] - g.origin[1]) / res], [(b[0] - g.origin[0]) / res])
         ok = (r >= 0) & (r < g.shape[0]) & (c >= 0) & (c < g.shape[1])
-        return not bool(g.occupied()[r[ok], c[ok]].any())
+        return not bool((g.L[r[ok], c[ok]] > self.cfg.l_occ_thresh).any())
 
     def _edge_information(self, field_: LikelihoodField, pose, k: int) -> np.ndarray:
         """The match's information (ScanMatcher.information), no std under ``min_info_std``."""
@@ -913,7 +916,7 @@ class Mapper:
         cov = np.linalg.inv(info + np.eye(3) * 1e-2)  # ~10 m / 10 rad where nothing pins it
         return information(cov, self.cfg.graph.min_info_std)
 
-    def _optimize_if_needed(self, k: int, final: bool = False) -> None:
+    def _optimize_if_needed(self, final: bool = False) -> None:
         """Optimise when loop edges disagree with the poses: online, the newest edges by
         ``optimize_residual``; at the end (``final``), any loop edge by ``final_residual`` (where
         every loop agrees with the poses to a few mm, the match tracked the site and an
@@ -937,7 +940,7 @@ class Mapper:
         if moved < 1e-3:
             return
         after = tuple(self.graph.poses[-1])
-        self.correction = compose(apply(after, relative(before, (0.0, 0.0, 0.0))), self.correction)
+        self.correction = compose(compose(after, inverse(before)), self.correction)
         self._rebuild()
 
     def _rebuild(self) -> None:
@@ -955,7 +958,7 @@ class Mapper:
         """The end of a mapping run: one optimisation over the loop edges still pending (those
         whose error was too small to trigger one), and the map drawn again."""
         if self.cfg.loop_closure and len(self.graph):
-            self._optimize_if_needed(len(self.graph) - 1, final=True)
+            self._optimize_if_needed(final=True)
 
 
 # ---------------------------------------------------------------------------- localisation

@@ -47,7 +47,6 @@ Pose = tuple[float, float, float]
 class GraphConfig:
     node_distance: float = 0.3        # m driven between key scans
     node_angle: float = math.radians(20.0)  # ... or turned
-    local_nodes: int = 6              # previous nodes whose scans make the sequential edge's submap
     submap_range: float = 6.0         # m: returns past this stay out of the submaps (small grids, fast fields)
     loop_radius: float = 1.5          # m: old nodes this near are loop candidates
     loop_min_path: float = 4.0        # m of driving between a node and a loop candidate
@@ -143,7 +142,7 @@ class PoseGraph:
         e = self.errors(poses)
         return float(np.einsum("ma,mab,mb->", e, np.asarray(self.info), e))
 
-    def loop_weights(self, phi: float, poses: np.ndarray | None = None) -> np.ndarray:
+    def loop_weights(self, phi: float, errors: np.ndarray | None = None) -> np.ndarray:
         """Dynamic covariance scaling (Agarwal et al. 2013, eq. 14) of each edge: a loop edge with
         chi^2 = e^T O e over ``phi`` counts with s^2, s = min(1, 2 phi / (phi + chi^2)), so a loop
         the other loops and the chain disagree with fades instead of bending the graph; the
@@ -151,7 +150,7 @@ class PoseGraph:
         w = np.ones(len(self.ii))
         if phi <= 0 or not self.ii:
             return w
-        e = self.errors(poses)
+        e = self.errors() if errors is None else errors
         chi = np.einsum("ma,mab,mb->m", e, np.asarray(self.info), e)
         s = np.minimum(1.0, 2 * phi / (phi + chi))
         loop = np.asarray(self.loop, bool)
@@ -177,7 +176,7 @@ class PoseGraph:
             # the robust weights from the second half on: from the chain's poses the good loops of a
             # drifted stretch look like the outliers; from the plain least-squares solution the
             # loops that disagree with the others do
-            om = om0 * self.loop_weights(robust if it >= iterations // 2 else 0.0)[:, None, None]
+            om = om0 * self.loop_weights(robust if it >= iterations // 2 else 0.0, e)[:, None, None]
             ci, si = np.cos(X[i, 2]), np.sin(X[i, 2])
             RiT = np.stack([np.stack([ci, si], -1), np.stack([-si, ci], -1)], -2)
             dRiT = np.stack([np.stack([-si, ci], -1), np.stack([-ci, -si], -1)], -2)  # d(R_i^T)/d th_i
