@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
+import sys
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
 
 from common.messages import BY_TYPE, Message
@@ -290,17 +291,44 @@ def to_map(msg: Message) -> dict[str, Any]:
     return _TO_MAP[type(msg)](msg)
 
 
-_PACKERS = threading.local()
+# msgspec's encoder writes the same bytes as msgpack's Packer(use_bin_type=True) for every value a
+# map above holds (the smallest int and str/bin/map header, a float as float64; tests/unit/test_codec.py
+# compares them), in C and with a fresh buffer per call (a failed encode leaves nothing behind). It is
+# stateless, so one serves every thread.
+_pack = msgspec.msgpack.Encoder().encode
+
+
+def _compile_lean_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
+    """to_map without the per-field numpy scalar tests: msgspec refuses a numpy scalar (TypeError,
+    np.float64 included), and :func:`encode` then takes the full to_map, so the bytes are the same."""
+    env: dict[str, Any] = {"ndarray": np.ndarray, "_array_map": _array_map, "T": cls.TYPE, "V": cls.VERSION}
+    lines = ["def lean_map(msg):", "    g = msg.__dict__"]
+    items = ['"_type": T', '"_v": V']
+    for i, (name, _) in enumerate(_PLANS[cls]):
+        meta = cls.__dataclass_fields__[name].metadata
+        if "array" in meta:
+            dtype = meta["array"][0]
+            env[f"dt{i}"] = dtype
+            lines += [f"    a = g[{name!r}]",
+                      # a builtin dtype is one object; any other equal one takes _array_map (same bytes)
+                      f"    if type(a) is ndarray and a.dtype is dt{i} and a.ndim:",
+                      f"        x{i} = {{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}",
+                      "    else:",
+                      f"        x{i} = _array_map(a, dt{i})"]
+            items.append(f"{name!r}: x{i}")
+        else:
+            items.append(f"{name!r}: g[{name!r}]")
+    lines.append("    return {" + ", ".join(items) + "}")
+    exec("\n".join(lines), env)  # noqa: S102 - our own field names, as dataclasses does
+    return env["lean_map"]
 
 
 def encode(msg: Message) -> bytes:
-    # one Packer per thread, kept: msgpack.packb builds a new one per call, 256 KiB buffer and all
-    # (a Packer resets itself after a failed pack, so a bad message leaves nothing behind)
+    cls = type(msg)
     try:
-        pack = _PACKERS.pack
-    except AttributeError:
-        pack = _PACKERS.pack = msgpack.Packer(use_bin_type=True).pack
-    return pack(_TO_MAP[type(msg)](msg))
+        return _pack(_LEAN_MAP[cls](msg))
+    except TypeError:  # a numpy scalar in a plain field (or a value neither encoder takes: it raises again)
+        return _pack(_TO_MAP[cls](msg))
 
 
 # ---------------------------------------------------------------------------- decode
@@ -367,6 +395,102 @@ def _compile_decoder(cls: type[Message]) -> Callable[[bytes | bytearray | memory
     return decode_one
 
 
+# ---------------------------------------------------------------------------- msgspec fast paths
+# The decoder a subscriber runs. Per class, a msgspec Struct of the envelope as it comes (``_type``,
+# ``_v`` one of the versions with every field, each field's type, a float finite, a string within
+# MAX_STRING or one of its choices, an array map with exactly dtype, shape and data, no other key) is
+# decoded and checked in C in one pass; the rest (an array's length against its shape, the bounds,
+# non-finite values, __post_init__) is a few lines of Python, as the compiled builds above. Whatever
+# does not pass (an older version, a missing or odd field, anything msgspec refuses) is decoded again
+# by the msgpack path above, which gives the precise error, or the message where that path accepts
+# what this one does not take (an extra key, an older version's payload). So this path accepts a
+# subset of what that one accepts and gives the same message for it (tests/unit/test_codec.py holds
+# them to the same outcome); it costs half that one's time in a tight loop and about two thirds just
+# after a thread wake (the caches cold), where a node meets a message.
+
+_FLOAT_MAX = sys.float_info.max
+_FINITE = Annotated[float, msgspec.Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]  # NaN and inf fail both bounds
+_ARRAY_STRUCTS: dict[tuple[str, int], type] = {}
+
+
+def _array_struct(dtype: np.dtype, ndim: int) -> type:
+    key = (dtype.str, ndim)
+    if key not in _ARRAY_STRUCTS:
+        dim = Annotated[int, msgspec.Meta(ge=0)]
+        _ARRAY_STRUCTS[key] = msgspec.defstruct(
+            f"_Array_{dtype.str}_{ndim}", [("dtype", Literal[dtype.str]), ("shape", tuple[(dim,) * ndim]),
+                                            ("data", bytes)], forbid_unknown_fields=True)
+    return _ARRAY_STRUCTS[key]
+
+
+def _compile_fast_decoder(cls: type[Message]) -> Callable[[bytes | bytearray | memoryview], Message]:
+    plan, fields = _PLANS[cls], cls.__dataclass_fields__
+    since = max((f.metadata.get("since", 1) for f in fields.values()), default=1)
+    versions = tuple(sorted(v for v in cls.READS if v >= since))  # the versions that carry every field
+    # ``_type`` a field, not the Struct's tag: msgspec takes a missing tag outside a union
+    spec: list[tuple[str, Any, Any]] = [("t_", Literal[cls.TYPE], msgspec.field(name="_type")),
+                                        ("v_", Literal[versions], msgspec.field(name="_v"))]
+    env: dict[str, Any] = {"cls": cls, "new": object.__new__, "slow": _SLOW_DECODERS[cls],
+                           "MAX_PAYLOAD_BYTES": MAX_PAYLOAD_BYTES,
+                           "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS, "frombuffer": np.frombuffer,
+                           "isfinite": np.isfinite, "MsgspecError": msgspec.MsgspecError}
+    lines = ["def decode_one(payload):",
+             "    if len(payload) > MAX_PAYLOAD_BYTES:",
+             "        return slow(payload)",
+             "    try:",
+             "        s = dec(payload)",
+             "    except MsgspecError:",
+             "        return slow(payload)"]
+    names = []
+    for i, (name, _) in enumerate(plan):
+        meta, kind = fields[name].metadata, _kind(fields[name])
+        attr = f"f{i}"  # a Struct field of any name (ours might clash with a Struct's own attributes)
+        x = f"x{i}"
+        names.append((name, x))
+        if kind == "array":
+            dtype, ndim, cols, finite = meta["array"]
+            spec.append((attr, _array_struct(dtype, ndim), msgspec.field(name=name)))
+            env[f"dt{i}"] = dtype
+            lines.append(f"    a = s.{attr}")
+            if ndim == 1:
+                lines.append("    n_ = a.shape[0]")
+            else:
+                lines += ["    n_ = 1", "    for d_ in a.shape:", "        n_ *= d_"]
+            test = f"n_ > MAX_ARRAY_ELEMENTS or len(a.data) != n_ * {dtype.itemsize}"
+            if cols is not None:
+                test += f" or a.shape[-1] != {cols}"
+            lines += [f"    if {test}:", "        return slow(payload)",
+                      f"    {x} = frombuffer(a.data, dt{i})"]
+            if ndim != 1:
+                lines.append(f"    {x} = {x}.reshape(a.shape)")
+            if finite and dtype.kind == "f":
+                lines += [f"    if n_ and not isfinite({x}).all():", "        return slow(payload)"]
+            continue
+        if kind == "float":
+            t: Any = _FINITE
+        elif kind == "int":
+            t = int
+        elif kind == "str":
+            choices = meta.get("choice")
+            t = (Literal[tuple(sorted(choices))] if choices is not None
+                 else Annotated[str, msgspec.Meta(max_length=MAX_STRING)])
+        else:
+            t = bytes
+        spec.append((attr, t, msgspec.field(name=name)))
+        lines.append(f"    {x} = s.{attr}")
+    lines += ["    obj = new(cls)",
+              f"    obj.__dict__.update({', '.join(f'{n}={x}' for n, x in names)})"]
+    if hasattr(cls, "__post_init__"):
+        env["post"] = cls.__post_init__
+        lines += ["    try:", "        post(obj)", "    except (ValueError, TypeError):",
+                  "        return slow(payload)"]
+    lines.append("    return obj")
+    struct = msgspec.defstruct(f"_Wire_{cls.__name__}", spec, forbid_unknown_fields=True)
+    env["dec"] = msgspec.msgpack.Decoder(struct).decode
+    exec("\n".join(lines), env)  # noqa: S102 - our own field names, as dataclasses does
+    return env["decode_one"]
+
+
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
     """Decode a payload of any known message type (for tools such as ``agv echo``)."""
     d = _unpack(payload)
@@ -378,8 +502,10 @@ def decode_any(payload: bytes | bytearray | memoryview) -> Message:
 
 
 _TO_MAP = {cls: _compile_to_map(cls) for cls in _PLANS}
+_LEAN_MAP = {cls: _compile_lean_map(cls) for cls in _PLANS}
 _BUILD = {cls: _compile_build(cls) for cls in _PLANS}
-_DECODERS = {cls: _compile_decoder(cls) for cls in _PLANS}
+_SLOW_DECODERS = {cls: _compile_decoder(cls) for cls in _PLANS}  # the reference the fast ones match
+_DECODERS = {cls: _compile_fast_decoder(cls) for cls in _PLANS}
 
 
 def to_jsonable(msg: Message, max_items: int = 16) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from tests.strategies import any_message, message_strategy
 def test_round_trip_every_type(cls, data):
     msg = data.draw(message_strategy(cls))
     payload = codec.encode(msg)
+    assert payload == pack(codec._to_map_generic(msg))  # msgspec's encoder writes msgpack's bytes
     assert codec.decode(payload, cls) == msg
     assert codec.decode_any(payload) == msg
 
@@ -186,6 +187,44 @@ def test_compiled_codec_paths_match_the_generic_ones(msg, data):
     cls = type(msg)
     fast, slow = _outcome(codec._BUILD[cls], dict(d)), _outcome(codec._build, cls, dict(d))
     assert fast == slow
+    # the decoder subscribers run (msgspec, falling back to the msgpack path) gives the same outcome
+    assert _outcome(codec.decoder(cls), pack(d)) == _outcome(codec._SLOW_DECODERS[cls], pack(d))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msg=any_message, data=st.data())
+def test_msgspec_decoder_matches_the_msgpack_one_on_mutated_bytes(msg, data):
+    payload = bytearray(codec.encode(msg))
+    for _ in range(data.draw(st.integers(1, 3))):
+        i = data.draw(st.integers(0, max(len(payload) - 1, 0)))
+        if data.draw(st.booleans()) and payload:
+            payload[i] ^= data.draw(st.integers(1, 255))
+        else:
+            payload[i:i] = data.draw(st.binary(min_size=1, max_size=3))
+    cls = type(msg)
+    assert _outcome(codec.decoder(cls), bytes(payload)) == _outcome(codec._SLOW_DECODERS[cls], bytes(payload))
+
+
+def test_msgspec_decoder_on_maps_msgspec_refuses_or_msgpack_reads_otherwise():
+    good = raw(scan())
+    d = codec.decoder(m.LaserScan)
+    head, body = pack(good)[0], pack(good)[1:]  # a fixmap: its header, its entries
+    cases = [
+        {**good, "extra": 1},  # an unknown key: ignored, as the msgpack path does
+        {**good, "extra": {1: 2}},  # an unknown key holding what msgpack's strict_map_key refuses
+        {**good, "ranges": {**good["ranges"], "x": 1}},  # an array map with a fourth key
+        {**good, "stamp": 2},  # an int for a float
+        {**good, "seq": 2**64 - 1},
+        {**good, "angle_min": 1e308 * 10},
+    ]
+    more = bytes([head + 1])  # one entry more
+    raws = [more + body + pack("seq") + pack(9),  # a key twice: the last one wins, as in msgpack
+            more + body + pack("_type") + pack("Odometry"),  # _type twice: the last one read
+            more + body + pack(b"seq") + pack(9),  # a binary key
+            pack(good) + b"\x00"]  # trailing bytes
+    for payload in [pack(c) for c in cases] + raws:
+        assert _outcome(d, payload) == _outcome(codec._SLOW_DECODERS[m.LaserScan], payload)
+    assert _outcome(d, raws[0])[1].seq == 9
 
 
 def test_compiled_encoder_takes_numpy_scalars_and_unusual_arrays_as_the_generic_one():
