@@ -23,29 +23,49 @@ from common.rl.dqn import DQN
 
 class NumpyMLP:
     """An ``nn.Sequential`` of Linear layers, each followed by at most one ReLU or Tanh
-    (common.rl.networks.mlp), as numpy calls: per layer h = h @ W.T + b, then the activation in place."""
+    (common.rl.networks.mlp), as numpy calls: per layer h = W h + b, then the activation in place.
+
+    One observation (1-D) goes through ``W`` as torch stores it, (out, in) in C order: a
+    matrix-vector product over contiguous rows (1.7 us for 128 x 128 here, against 3.1 us through the
+    transposed view a row vector needs). A batch (2-D, one row per sample) takes the transposed view;
+    :meth:`columns` takes one sample per column (the Q-filter's two)."""
 
     def __init__(self, seq: nn.Sequential) -> None:
         self.module = seq
-        self.layers: list[tuple[np.ndarray, np.ndarray, np.ufunc | None]] = []
+        # (W, W.T, b, b as a column, activation): every array a view of the torch parameters (no
+        # copy), so their in-place updates show here
+        self.layers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ufunc | None]] = []
         for m in seq:
             if isinstance(m, nn.Linear):
-                # W.T is a transposed view (no copy), so the parameters' in-place updates show here
-                self.layers.append((m.weight.detach().numpy().T, m.bias.detach().numpy(), None))
-            elif isinstance(m, (nn.ReLU, nn.Tanh)) and self.layers and self.layers[-1][2] is None:
-                w, b, _ = self.layers[-1]
-                self.layers[-1] = (w, b, _relu if isinstance(m, nn.ReLU) else np.tanh)
+                w, b = m.weight.detach().numpy(), m.bias.detach().numpy()
+                self.layers.append((w, w.T, b, b[:, None], None))
+            elif isinstance(m, (nn.ReLU, nn.Tanh)) and self.layers and self.layers[-1][4] is None:
+                self.layers[-1] = self.layers[-1][:4] + (_relu if isinstance(m, nn.ReLU) else np.tanh,)
             else:
                 raise TypeError(f"no numpy forward for {type(m).__name__} here")
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = x
         dot, relu, maximum = np.dot, _relu, np.maximum
-        for w, b, act in self.layers:
-            h = dot(h, w)  # a new array: the caller's x is never written
+        one = h.ndim == 1
+        for w, wt, b, _, act in self.layers:
+            h = dot(w, h) if one else dot(h, wt)  # a new array: the caller's x is never written
             h += b
             if act is relu:
                 maximum(h, 0.0, out=h)  # _relu's call, without a Python frame per layer
+            elif act is not None:
+                act(h, out=h)
+        return h
+
+    def columns(self, x: np.ndarray) -> np.ndarray:
+        """The forward pass of ``x`` (in, k): one sample per column, (out, k) back."""
+        h = x
+        dot, relu, maximum = np.dot, _relu, np.maximum
+        for w, _, _, bc, act in self.layers:
+            h = dot(w, h)
+            h += bc
+            if act is relu:
+                maximum(h, 0.0, out=h)
             elif act is not None:
                 act(h, out=h)
         return h
@@ -62,6 +82,7 @@ class NumpyDDPG:
         self.agent = agent
         self._mid = agent._mid.numpy()
         self._half = agent._half.numpy()
+        self._mid_col, self._half_col = self._mid[:, None], self._half[:, None]
         self._bind()
 
     def _bind(self) -> None:
@@ -85,21 +106,22 @@ class NumpyDDPG:
         return a
 
     def q_pair(self, obs: np.ndarray, a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
-        """[Q(obs, a1), Q(obs, a2)]: :meth:`q` of the two stacked rows the Q-filter compares, the
-        rows built in place (np.stack and np.concatenate were half the critic's time)."""
+        """[Q(obs, a1), Q(obs, a2)]: :meth:`q` of the two (obs, a) the Q-filter compares, built in
+        place as the two columns of one array (np.stack and np.concatenate were half the critic's
+        time; a column each lets every layer run on the parameters as torch stores them)."""
         self._fresh()
         n = self.agent.obs_dim
-        x = np.empty((2, n + self.agent.act_dim), np.float32)
-        x[:, :n] = obs
-        x[0, n:] = a1
-        x[1, n:] = a2
-        a_n = x[:, n:]
-        np.subtract(a_n, self._mid, out=a_n)
-        np.divide(a_n, self._half, out=a_n)
+        x = np.empty((n + self.agent.act_dim, 2), np.float32)
+        x[:n] = obs[:, None]
+        a_n = x[n:]
+        a_n[:, 0] = a1
+        a_n[:, 1] = a2
+        np.subtract(a_n, self._mid_col, out=a_n)
+        np.divide(a_n, self._half_col, out=a_n)
         np.maximum(a_n, -1.0, out=a_n)  # clamp(-1, 1), NaN kept
         np.minimum(a_n, 1.0, out=a_n)
-        q = self.critic(x)[:, 0]
-        return q if self.critic2 is None else np.minimum(q, self.critic2(x)[:, 0])
+        q = self.critic.columns(x)[0]
+        return q if self.critic2 is None else np.minimum(q, self.critic2.columns(x)[0])
 
     def q(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """Q(s, a) with a in environment units (the smaller of the twin critics when there are two)."""
