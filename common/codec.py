@@ -298,13 +298,23 @@ def to_map(msg: Message) -> dict[str, Any]:
 _pack = msgspec.msgpack.Encoder().encode
 
 
-def _compile_lean_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
-    """to_map without the per-field numpy scalar tests: msgspec refuses a numpy scalar (TypeError,
-    np.float64 included), and :func:`encode` then takes the full to_map, so the bytes are the same."""
-    env: dict[str, Any] = {"ndarray": np.ndarray, "_array_map": _array_map, "T": cls.TYPE, "V": cls.VERSION}
-    lines = ["def lean_map(msg):", "    g = msg.__dict__"]
-    items = ['"_type": T', '"_v": V']
-    for i, (name, _) in enumerate(_PLANS[cls]):
+_OutArray = msgspec.defstruct("_OutArray", [("dtype", str), ("shape", tuple), ("data", bytes)], gc=False)
+
+
+def _compile_lean_encode(cls: type[Message]) -> Callable[[Message], bytes]:
+    """encode through a msgspec Struct of the envelope (its fields in the map's order, under the map's
+    keys, so the same bytes as the map: msgspec writes a Struct as that map), without the per-field
+    numpy scalar tests of to_map: msgspec refuses a numpy scalar (TypeError, np.float64 included),
+    and :func:`encode` then takes the full to_map. A Struct's keys are encoded once, not per call."""
+    plan = _PLANS[cls]
+    spec = [("t_", object, msgspec.field(name="_type")), ("v_", object, msgspec.field(name="_v"))]
+    spec += [(f"f{i}", object, msgspec.field(name=name)) for i, (name, _) in enumerate(plan)]
+    env: dict[str, Any] = {"ndarray": np.ndarray, "_array_map": _array_map, "T": cls.TYPE, "V": cls.VERSION,
+                           "Out": msgspec.defstruct(f"_Out_{cls.__name__}", spec, gc=False),
+                           "OutArray": _OutArray, "pack": _pack}
+    lines = ["def lean_encode(msg):", "    g = msg.__dict__"]
+    args = ["T", "V"]
+    for i, (name, _) in enumerate(plan):
         meta = cls.__dataclass_fields__[name].metadata
         if "array" in meta:
             dtype = meta["array"][0]
@@ -312,21 +322,21 @@ def _compile_lean_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]
             lines += [f"    a = g[{name!r}]",
                       # a builtin dtype is one object; any other equal one takes _array_map (same bytes)
                       f"    if type(a) is ndarray and a.dtype is dt{i} and a.ndim:",
-                      f"        x{i} = {{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}",
+                      f"        x{i} = OutArray({dtype.str!r}, a.shape, a.tobytes())",
                       "    else:",
                       f"        x{i} = _array_map(a, dt{i})"]
-            items.append(f"{name!r}: x{i}")
+            args.append(f"x{i}")
         else:
-            items.append(f"{name!r}: g[{name!r}]")
-    lines.append("    return {" + ", ".join(items) + "}")
+            args.append(f"g[{name!r}]")
+    lines.append(f"    return pack(Out({', '.join(args)}))")
     exec("\n".join(lines), env)  # noqa: S102 - our own field names, as dataclasses does
-    return env["lean_map"]
+    return env["lean_encode"]
 
 
 def encode(msg: Message) -> bytes:
     cls = type(msg)
     try:
-        return _pack(_LEAN_MAP[cls](msg))
+        return _LEAN_ENCODE[cls](msg)
     except TypeError:  # a numpy scalar in a plain field (or a value neither encoder takes: it raises again)
         return _pack(_TO_MAP[cls](msg))
 
@@ -502,7 +512,7 @@ def decode_any(payload: bytes | bytearray | memoryview) -> Message:
 
 
 _TO_MAP = {cls: _compile_to_map(cls) for cls in _PLANS}
-_LEAN_MAP = {cls: _compile_lean_map(cls) for cls in _PLANS}
+_LEAN_ENCODE = {cls: _compile_lean_encode(cls) for cls in _PLANS}
 _BUILD = {cls: _compile_build(cls) for cls in _PLANS}
 _SLOW_DECODERS = {cls: _compile_decoder(cls) for cls in _PLANS}  # the reference the fast ones match
 _DECODERS = {cls: _compile_fast_decoder(cls) for cls in _PLANS}
