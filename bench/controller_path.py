@@ -44,6 +44,10 @@ two trees on this 2-core machine at load 7-10, so absolute values are ~1.5x a qu
     step                736             159
     cmd_put              21              11   encode + zenoh put (no peer here)
     total               842             212
+
+Session 10 (c84e004 against b9f1447, the least of 12 runs each, alternating; a shared machine):
+decode 11.2 -> 6.6 (msgspec), critic 40 -> 35 (the Q-filter's two (obs, a) as the two columns of one
+array: each layer W @ X on the weights as torch stores them), cmd_put 8.8 -> 6.9, total 187 -> 172.
 """
 
 from __future__ import annotations

@@ -10,7 +10,10 @@
    156-179 us; scan_to_cmd_vel p50 498-669 us, ratio 3.2 / 3.6 / 4.2 (median 3.6), against
    1082-3679 us, ratio 6.5 / 19.9 / 23.2 before. Short of 2x: the controller's own path is ~210 us
    per scan in-process (bench/controller_path.py), more than a raw round trip; bench/stack_path.py
-   stamps the live path stage by stage (the controller's work after a wake is ~220 us).
+   stamps the live path stage by stage (the controller's work after a wake is ~220 us). Session 10
+   (c84e004: msgspec codec, the Q-filter's critic on the stored weights), 14 runs each alternating
+   with b9f1447 on a shared machine (load 2-7): ratio 2.91-3.97 (median 3.29) -> 2.82-3.43 (median
+   3.09), raw p50 175-277 us, scan_to_cmd_vel p50 520-789 us (median 657).
 2. Episode wall time: the same episodes in-process (NavStack) and distributed in lockstep
    (DistributedStack, real processes). Target: distributed <= 3x in-process.
 """

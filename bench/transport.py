@@ -52,6 +52,13 @@ thread's CPU per trip: the codec costs 3-5x its back-to-back figure above when i
 meets it (after a thread wake): encode 7-9 us, decode 17-19 us, ~50-57 us for the four; the rest of
 the gap (~15-35 us) is zenoh's own threads and put using more CPU after them (tx +7, rx +3 us per
 process and trip); the extra wall time equals the extra CPU, and no thread waits for the GIL.
+
+Session 10 (c84e004, against b9f1447, 14 runs each alternating, a shared machine at load 2-7): the
+codec is msgspec's (a per-class Struct of the envelope each way, the msgpack path kept for what it
+refuses, the same bytes and errors). codec.encode back to back / cold 2.8-8.3 / 6.9-20 -> 1.3-7 /
+3.6-13 us, codec.decode 4.5-14 / 10-30 -> 2.3-6 / 6-21 us; in the live path (transport_path.py)
+the four calls 55-78 -> 40-51 us a round trip. typed_helpers / raw_zenoh p50 1.44-1.65 (median
+1.54) -> 1.29-1.58 (median 1.38), every side-by-side pair faster (0.81-0.99); still short of 1.2.
 """
 
 from __future__ import annotations
