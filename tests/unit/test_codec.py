@@ -246,3 +246,27 @@ def test_an_encode_that_fails_leaves_nothing_behind_for_the_next():
         with pytest.raises((OverflowError, UnicodeEncodeError)):
             codec.encode(bad)
         assert codec.encode(good) == pack(codec._to_map_generic(good))
+
+
+def test_one_encoder_and_decoder_serve_every_thread():
+    # msgspec's Encoder and the per-class Decoders are shared by all threads (a node's publishers and
+    # subscriber workers): concurrent calls must give every thread its own bytes and messages
+    import threading
+
+    msgs = [scan(seq=i, ranges=np.full(i + 1, float(i), np.float32)) for i in range(8)]
+    want = [pack(codec._to_map_generic(x)) for x in msgs]
+    bad = []
+
+    def work(k: int) -> None:
+        for j in range(1500):
+            i = (j + k) % len(msgs)
+            b = codec.encode(msgs[i])
+            if b != want[i] or codec.decode(b, m.LaserScan) != msgs[i]:
+                bad.append((k, i))
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not bad
