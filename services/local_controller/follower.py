@@ -26,7 +26,14 @@ and a Replan. Behaviour:
 - a Path with status "no_path" (or no points) -> state "failed", zero command;
 - moving obstacles (``dynamic_avoidance``, on by default): every scan updates a
   :class:`~services.local_controller.movers.MoverTracker`; a command predicted to meet a mover
-  within the shield's horizon is replaced by the nearest one that does not (see :mod:`movers`).
+  within the shield's horizon is replaced by the nearest one that does not (see :mod:`movers`);
+- yielding (``yielding``, opt-in, with dynamic avoidance): a mover coming head-on where there is no room
+  to let it by makes the robot back off along the path it drove to the last spot with room on a
+  side, pull in there and wait until the mover has passed (with ``step_aside``, a robot halted in
+  front of one with room beside its line steps aside where it is); state "driving", detail
+  "yielding to a mover: PHASE"
+  (:mod:`yielding`). Its drive commands go through the front stop and braking cap (pulling in, at
+  0.2 m/s at most, with a 5 cm braking margin), its wait through the shield.
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ from services.local_controller.recovery import (
     RecoveryConfig,
     RecoveryInput,
 )
+from services.local_controller.yielding import Yield, YieldConfig
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,11 @@ class FollowerConfig:
     crawl_dist: float = 0.4
     crawl_near: float = 0.6        # m: a robot centred in a 1.0 m aisle is 0.5 m from either side
     recovery: RecoveryConfig | None = RecoveryConfig()  # None: replan at the first stall
+    # a mover coming head-on where it cannot be let by: back off along the driven path to where
+    # there is room, pull in, and wait until it has passed (services/local_controller/yielding.py).
+    # Opt-in (YieldConfig()): on the generated benchmark it turned collisions into timeouts in the
+    # narrow corridors but cost successes elsewhere (see the README, issue 12). None: the shield alone
+    yielding: YieldConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -145,6 +158,9 @@ class WaypointFollower:
         # the follower's safety rules bound what recovery may ask for, so it plans with the same ones
         self.recovery = (Recovery(replace(cfg.recovery, robot_radius=cfg.robot_radius, front_stop=cfg.safety_min))
                          if cfg.recovery is not None else None)
+        self.yielder = (Yield(replace(cfg.yielding, robot_radius=cfg.robot_radius))
+                        if cfg.yielding is not None and cfg.dynamic_avoidance else None)
+        self._yielding = False
         self._path_detail = ""
         self._finished = {b: 0 for b in (*BEHAVIOURS, "exhausted")}  # recovery counts of earlier goals
         self._reset_counters(0.0)
@@ -153,6 +169,9 @@ class WaypointFollower:
         """Forget the scan stack and the mover tracks (the sim was reset)."""
         self.builder = ObservationBuilder(self.builder.cfg)
         self.tracker.reset()
+        if self.yielder is not None:
+            self.yielder.reset()
+        self._yielding = False
         self._finish_goal()  # a stall of the old run says nothing about this one (even for the same goal id)
         if self.state == "driving":
             self._set_state("driving", self._driving_detail())
@@ -244,6 +263,10 @@ class WaypointFollower:
         if min_r <= c.crawl_near and self._crawl is None:
             self._crawl = (scan.stamp, odom.x, odom.y)
         rec = self.recovery
+        if self.yielder is not None:
+            yielded = self._yield(scan, odom, ranges, movers)
+            if yielded is not None:
+                return yielded
         if rec is not None and rec.active:
             done = self._recover(rec.step(self._recovery_input(scan, odom, ranges, movers)), scan, odom, ranges,
                                  movers, self._zero(scan))
@@ -281,18 +304,20 @@ class WaypointFollower:
         """The follower's stop answering ``scan`` (built only on the steps that answer with it)."""
         return Twist(stamp=scan.stamp, v=0.0, w=0.0, seq=scan.seq, source="follower")
 
-    def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float, min_r: float | None = None) -> float:
-        """v after the front stop and the braking cap; ``min_r``: the scan's nearest finite return, if known."""
+    def _safety_cap(self, scan: LaserScan, ranges: np.ndarray, v: float, min_r: float | None = None,
+                    margin: float | None = None) -> float:
+        """v after the front stop and the braking cap; ``min_r``: the scan's nearest finite return, if known;
+        ``margin``: the cap's margin in place of ``brake_margin``."""
         # the front beams are some of the beams, so their nearest finite return is no nearer than
         # min_r: with min_r at or beyond safety_min the front stop cannot bind (the same answer)
         if ((min_r is None or not min_r >= self.cfg.safety_min)
                 and self._front_min(scan, ranges) < self.cfg.safety_min):
             return 0.0  # hard stop of forward motion; rotation in place is still allowed
-        if not v > 0.0 or self._braking_clear(v, _finite_min(ranges) if min_r is None else min_r):
+        if not v > 0.0 or self._braking_clear(v, _finite_min(ranges) if min_r is None else min_r, margin):
             return v  # what min(v, braking speed) gives: the cap cannot bind (the cap is >= 0)
-        return min(v, self._braking_speed(scan, ranges))
+        return min(v, self._braking_speed(scan, ranges, margin))
 
-    def _braking_clear(self, v: float, min_r: float) -> bool:
+    def _braking_clear(self, v: float, min_r: float, margin: float | None = None) -> bool:
         """Whether every return is so far that the braking cap is surely above v (open space).
 
         A return the disc would sweep (x > 0, |y| < reach) at range r has x = sqrt(r^2 - y^2) >
@@ -303,7 +328,7 @@ class WaypointFollower:
         reach = c.robot_radius + 0.02
         if not (c.decel > 0.0 and min_r > reach and math.isfinite(min_r)):
             return min_r == math.inf and c.decel > 0.0  # no finite return at all: nothing to brake for
-        gap = math.sqrt(min_r * min_r - reach * reach) - reach - c.brake_margin - 1e-6
+        gap = math.sqrt(min_r * min_r - reach * reach) - reach - (c.brake_margin if margin is None else margin) - 1e-6
         return gap > 0.0 and math.sqrt(2.0 * c.decel * gap) > v * (1.0 + 1e-9)
 
     def _shielded(self, v: float, w: float, odom: Odometry, movers) -> tuple[float, float]:
@@ -315,6 +340,52 @@ class WaypointFollower:
             v, w = self.shield.filter((v, w), (odom.x, odom.y, odom.theta), (odom.v, odom.w), movers, static,
                                       trail, goal)
         return v, w
+
+    # ---- yielding to a mover ----------------------------------------------------------------
+    def _yield(self, scan: LaserScan, odom: Odometry, ranges: np.ndarray, movers) -> StepResult | None:
+        """The yield's command while one runs (front stop and braking cap on it; the shield on its
+        wait), else None; its end resets the stall rules (backing off is no stall)."""
+        y = self.yielder
+        assert y is not None
+        pose = (odom.x, odom.y, odom.theta)
+        side = self._side_room(scan, ranges)
+        y.record(pose, *side)
+        act = y.step(scan.stamp, pose, odom.v, movers, self.tracker.points[~self.tracker.moving_mask], side) \
+            if movers or y.active else None
+        if act is None:
+            if self._yielding:
+                self._yielding = False
+                self._reset_counters(scan.stamp)
+                if self.recovery is not None and self.recovery.active:
+                    self.recovery.cancel()
+                self._set_state("driving", self._driving_detail())
+            return None
+        self._yielding = True
+        phase, v, w = act
+        if phase == "aside":  # pulling in beside a wall: slowly, so a short margin brakes in time
+            v = min(v, y.cfg.aside_speed)
+        if self.cfg.safety_stop:
+            v = self._safety_cap(scan, ranges, v, margin=y.cfg.aside_margin if phase == "aside" else None)
+        if phase == "wait":
+            v, w = self._shielded(v, w, odom, movers)
+        self._set_state("driving", f"yielding to a mover: {phase}")
+        return StepResult(Twist(stamp=scan.stamp, v=v, w=w, seq=scan.seq, source="follower"),
+                          self._status(scan.stamp, odom))
+
+    def _side_room(self, scan: LaserScan, ranges: np.ndarray) -> tuple[float, float]:
+        """Free space to the left and to the right (the beams nearest +-90 degrees; 0 where the scan
+        does not look that way)."""
+        out = []
+        for side in (math.pi / 2, -math.pi / 2):
+            i = int(round((side - scan.angle_min) / scan.angle_increment))
+            i = min(max(i, 0), len(ranges) - 1)
+            if abs(scan.angle_min + i * scan.angle_increment - side) > 0.1:
+                out.append(0.0)
+                continue
+            r = ranges[max(i - 2, 0):i + 3]
+            r = r[np.isfinite(r)]
+            out.append(float(r.min()) if r.size else float(scan.range_max))
+        return out[0], out[1]
 
     # ---- recovery ---------------------------------------------------------------------------
     def _recovery_input(self, scan: LaserScan, odom: Odometry, ranges: np.ndarray, movers) -> RecoveryInput:
@@ -373,7 +444,7 @@ class WaypointFollower:
             return w
         return math.copysign(max(abs(w), self.cfg.spin_speed), bearing)
 
-    def _braking_speed(self, scan: LaserScan, ranges: np.ndarray) -> float:
+    def _braking_speed(self, scan: LaserScan, ranges: np.ndarray, margin: float | None = None) -> float:
         """The largest v from which the robot still stops before the nearest return in its path."""
         c = self.cfg
         b = self._beams(scan, ranges)
@@ -391,7 +462,7 @@ class WaypointFollower:
         # travel until the disc's front touches a return at lateral offset y: x - sqrt(reach^2 - y^2)
         ya = y[ahead]
         travel = x[ahead] - np.sqrt(reach * reach - ya * ya)
-        gap = float(np.minimum.reduce(travel)) - c.brake_margin
+        gap = float(np.minimum.reduce(travel)) - (c.brake_margin if margin is None else margin)
         return math.sqrt(2.0 * c.decel * max(gap, 0.0))
 
     def _resume_index(self, odom: Odometry) -> int:
