@@ -12,6 +12,24 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+
+Pose2 = tuple[float, float, float]
+
+
+def compose_pose(a: Pose2, b: Pose2) -> Pose2:
+    """a * b: the pose b (given in frame a) in a's parent frame."""
+    ax, ay, at = a
+    c, s = math.cos(at), math.sin(at)
+    return ax + c * b[0] - s * b[1], ay + s * b[0] + c * b[1], wrap_angle(at + b[2])
+
+
+def inverse_pose(a: Pose2) -> Pose2:
+    """a^-1, so that compose_pose(a, inverse_pose(a)) is the identity."""
+    ax, ay, at = a
+    c, s = math.cos(at), math.sin(at)
+    return -c * ax - s * ay, s * ax - c * ay, wrap_angle(-at)
+
+
 def to_vehicle_frame(x: float, y: float, theta: float, xt: float, yt: float) -> tuple[float, float]:
     """The target (xt, yt) in the frame of a vehicle at (x, y, theta): eq. (1) and (2)."""
     dx, dy = xt - x, yt - y

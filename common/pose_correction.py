@@ -18,20 +18,12 @@ import math
 from collections import deque
 from dataclasses import dataclass, replace
 
+from common.geometry import compose_pose as compose
+from common.geometry import inverse_pose as inverse
 from common.messages import Odometry, PoseEstimate
 
 Pose = tuple[float, float, float]
 POSE_SOURCES = ("odom", "pose")  # what a planner or controller drives on: --pose-source
-
-
-def compose(a: Pose, b: Pose) -> Pose:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], math.remainder(a[2] + b[2], 2 * math.pi))
-
-
-def inverse(a: Pose) -> Pose:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2])
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
+from common.geometry import compose_pose as compose
+from common.geometry import inverse_pose as inverse
+from common.geometry import wrap_angle as wrap
 from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
 from services.mapper.graph import GraphConfig, PoseGraph, apply, information, relative
 
@@ -117,21 +120,7 @@ class MapperConfig:
 
 
 # ---------------------------------------------------------------------------- 2-D poses
-def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
-    """a * b: the pose b (given in frame a) in a's parent frame."""
-    ax, ay, at = a
-    c, s = math.cos(at), math.sin(at)
-    return ax + c * b[0] - s * b[1], ay + s * b[0] + c * b[1], wrap(at + b[2])
-
-
-def inverse(a: tuple[float, float, float]) -> tuple[float, float, float]:
-    ax, ay, at = a
-    c, s = math.cos(at), math.sin(at)
-    return -c * ax - s * ay, s * ax - c * ay, wrap(-at)
-
-
-def wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
+# compose, inverse and wrap are common/geometry.py's (the pose correction of the nodes uses the same)
 
 
 # ---------------------------------------------------------------------------- ray tracing
