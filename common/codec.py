@@ -181,6 +181,18 @@ _ARRAY_FIELDS = {cls: tuple(n for n, _ in _PLANS[cls] if "array" in cls.__datacl
 _PLAIN = frozenset({float, int, str, bytes, bool})
 
 
+def _array_field_lines(env: dict[str, Any], i: int, name: str, dtype: np.dtype, dtype_test: str,
+                       fast: str) -> list[str]:
+    """A generated encoder's lines for array field ``name`` (the i-th): ``fast`` (an expression of
+    ``a``) for an ndarray of the field's dtype (``a.dtype <dtype_test> dt<i>``), else _array_map."""
+    env[f"dt{i}"] = dtype
+    return [f"    a = g[{name!r}]",
+            f"    if type(a) is ndarray and a.ndim and a.dtype {dtype_test} dt{i}:",
+            f"        x{i} = {fast}",
+            "    else:",
+            f"        x{i} = _array_map(a, dt{i})"]
+
+
 def _compile_to_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
     env: dict[str, Any] = {"ndarray": np.ndarray, "np_generic": np.generic, "_array_map": _array_map,
                            "PLAIN": _PLAIN, "T": cls.TYPE, "V": cls.VERSION}
@@ -190,13 +202,9 @@ def _compile_to_map(cls: type[Message]) -> Callable[[Message], dict[str, Any]]:
         meta = cls.__dataclass_fields__[name].metadata
         if "array" in meta:
             dtype = meta["array"][0]
-            env[f"dt{i}"] = dtype
-            lines += [f"    a = g[{name!r}]",
-                      # tobytes() writes C order whatever the layout, as _array_map's copy would
-                      f"    if type(a) is ndarray and a.ndim and a.dtype == dt{i}:",
-                      f"        x{i} = {{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}",
-                      "    else:",
-                      f"        x{i} = _array_map(a, dt{i})"]
+            # tobytes() writes C order whatever the layout, as _array_map's copy would
+            lines += _array_field_lines(env, i, name, dtype, "==",
+                                        f"{{'dtype': {dtype.str!r}, 'shape': list(a.shape), 'data': a.tobytes()}}")
         else:
             lines += [f"    x{i} = g[{name!r}]",
                       f"    if type(x{i}) not in PLAIN and isinstance(x{i}, np_generic):",
@@ -318,13 +326,8 @@ def _compile_lean_encode(cls: type[Message]) -> Callable[[Message], bytes]:
         meta = cls.__dataclass_fields__[name].metadata
         if "array" in meta:
             dtype = meta["array"][0]
-            env[f"dt{i}"] = dtype
-            lines += [f"    a = g[{name!r}]",
-                      # a builtin dtype is one object; any other equal one takes _array_map (same bytes)
-                      f"    if type(a) is ndarray and a.dtype is dt{i} and a.ndim:",
-                      f"        x{i} = OutArray({dtype.str!r}, a.shape, a.tobytes())",
-                      "    else:",
-                      f"        x{i} = _array_map(a, dt{i})"]
+            # a builtin dtype is one object; any other equal one takes _array_map (same bytes)
+            lines += _array_field_lines(env, i, name, dtype, "is", f"OutArray({dtype.str!r}, a.shape, a.tobytes())")
             args.append(f"x{i}")
         else:
             args.append(f"g[{name!r}]")

@@ -10,8 +10,8 @@ from common.messages import LaserScan, Odometry, Path
 from services.local_controller.follower import FollowerConfig, WaypointFollower
 from services.local_controller.pid import PIDController
 from services.local_controller.recovery import RecoveryConfig
+from tests.raycast import AINC, AMIN, disc_ranges
 
-AMIN, AINC = -math.pi / 2 + math.pi / 720, math.pi / 360
 # the stall rules alone: recovery's first step is the replan (its sequence: test_controller_recovery)
 REPLAN_AT_ONCE = RecoveryConfig(order=("replan",))
 
@@ -133,17 +133,6 @@ def test_no_path_fails():
     assert res.status.state == "failed" and res.twist.v == 0.0
 
 
-def _disc_scan(pose, cx, cy, r):
-    x, y, th = pose
-    ang = th + AMIN + AINC * np.arange(360)
-    d = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    oc = np.array([x - cx, y - cy])
-    b = d @ oc
-    disc = b * b - (oc @ oc - r * r)
-    t = -b - np.sqrt(np.maximum(disc, 0.0))
-    return np.where((disc >= 0) & (t > 0), t, np.inf)
-
-
 def test_follower_keeps_clear_of_a_mover_crossing_its_path_and_forgets_it_after_a_reset():
     # path straight along +x; a 0.25 m disc crosses x = 1.6 upward at 0.3 m/s, timed to meet the robot
     def run(dynamic: bool):  # 15 s
@@ -153,7 +142,7 @@ def test_follower_keeps_clear_of_a_mover_crossing_its_path_and_forgets_it_after_
         gap = math.inf
         for k in range(150):
             my = -1.2 + 0.3 * robot.t
-            res = f.step(scan(k, robot.t, _disc_scan((robot.x, robot.y, robot.th), 1.6, my, 0.25)), robot.odom())
+            res = f.step(scan(k, robot.t, disc_ranges((robot.x, robot.y, robot.th), 1.6, my, 0.25)), robot.odom())
             robot.apply(res.twist.v, res.twist.w)
             gap = min(gap, math.hypot(robot.x - 1.6, robot.y - (-1.2 + 0.3 * robot.t)) - 0.45)
         return f, gap, robot
@@ -165,7 +154,7 @@ def test_follower_keeps_clear_of_a_mover_crossing_its_path_and_forgets_it_after_
     # clear) and never touches it ...
     assert gap > 0.0
     assert robot.x > 2.5  # ... and gets to the goal
-    ahead = _disc_scan((robot.x, robot.y, robot.th), robot.x + 1.0, robot.y, 0.25)
+    ahead = disc_ranges((robot.x, robot.y, robot.th), robot.x + 1.0, robot.y, 0.25)
     shielded.step(scan(151, robot.t, ahead), robot.odom())
     assert shielded.tracker.tracks
     shielded.step(scan(0, 0.0), Odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # sim time went back

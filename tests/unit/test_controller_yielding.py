@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from services.local_controller.yielding import Yield, YieldConfig, _Threat, aside_point, head_on
+from tests.raycast import disc_ranges
 
 
 @dataclass
@@ -156,17 +157,6 @@ def _ray_segments(pose, segments, n=360):
     return out
 
 
-def _disc(pose, cx, cy, r, n=360):
-    x, y, th = pose
-    ang = th + -math.pi / 2 + math.pi / 720 + math.pi / 360 * np.arange(n)
-    d = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    oc = np.array([x - cx, y - cy])
-    b = d @ oc
-    disc = b * b - (oc @ oc - r * r)
-    t = -b - np.sqrt(np.maximum(disc, 0.0))
-    return np.where((disc >= 0) & (t > 0), t, np.inf)
-
-
 # a 0.9 m corridor along x from -3 to 9, with a 1 m side opening on the left at x = 0.5 .. 1.5
 CORRIDOR = [((-3.0, -0.45), (9.0, -0.45)), ((-3.0, 0.45), (0.5, 0.45)), ((1.5, 0.45), (9.0, 0.45)),
             ((0.5, 0.45), (0.5, 2.0)), ((1.5, 0.45), (1.5, 2.0)), ((0.5, 2.0), (1.5, 2.0)),
@@ -187,7 +177,7 @@ def _corridor_run(yielding: bool):
     for k in range(400):
         mx = 8.0 - 0.4 * max(t - 3.0, 0.0)  # leaves x = 8 for -x at 0.4 m/s after 3 s, along y = 0
         pose = (robot.x, robot.y, robot.th)
-        r = np.minimum(_ray_segments(pose, CORRIDOR), _disc(pose, mx, 0.0, 0.25)).astype(np.float32)
+        r = np.minimum(_ray_segments(pose, CORRIDOR), disc_ranges(pose, mx, 0.0, 0.25)).astype(np.float32)
         amin, inc = -math.pi / 2 + math.pi / 720, math.pi / 360
         res = f.step(LaserScan(stamp=t, seq=k, angle_min=amin, angle_max=amin + 359 * inc, angle_increment=inc,
                                range_min=0.1, range_max=10.0, ranges=r),
