@@ -53,8 +53,8 @@ class AgvNavVectorEnv(gym.vector.VectorEnv):
             self.observation_space = batch_space(self.single_observation_space, n)
         else:
             self.observation_space = batch_differing_spaces([e.observation_space for e in self.envs])
-        casters = [e.core.lidar2d for e in self.envs]
-        self._batch = LidarBatch(casters) if all(c is not None for c in casters) else None  # type: ignore[arg-type]
+        self._batch: LidarBatch | None = None
+        self._batch_for: list[Any] = []  # the casters self._batch was built from
         self._autoreset = np.zeros(n, bool)
         self._obs: list[np.ndarray] = [np.zeros(first.observation_space.shape, np.float32)] * n
 
@@ -105,12 +105,23 @@ class AgvNavVectorEnv(gym.vector.VectorEnv):
 
     def _cast(self, robots: list[int]) -> dict[int, np.ndarray]:
         """Every driving robot's exact ranges, in one batched cast when all use the 2-D caster."""
-        if self._batch is None:
+        batch = self._caster_batch()
+        if batch is None:
             return {i: self.envs[i].core.exact_ranges("r0") for i in robots}
         cores = [self.envs[i].core for i in robots]
         poses = np.array([c.robots["r0"].pose for c in cores]).reshape(-1, 3)
-        out = self._batch.cast(poses, [c.mover_xy for c in cores], None, robots)
+        out = batch.cast(poses, [c.mover_xy for c in cores], None, robots)
         return dict(zip(robots, out))
+
+    def _caster_batch(self) -> LidarBatch | None:
+        """The batch over every robot's current 2-D caster (None with the pybullet caster), built
+        again when a robot's world was swapped (AgvNavEnv.set_world makes its caster anew): a batch
+        kept from before would cast against the old world."""
+        casters = [e.core.lidar2d for e in self.envs]
+        if len(casters) != len(self._batch_for) or any(a is not b for a, b in zip(casters, self._batch_for)):
+            self._batch_for = casters
+            self._batch = LidarBatch(casters) if all(c is not None for c in casters) else None  # type: ignore[arg-type]
+        return self._batch
 
     def render(self) -> tuple[Any, ...] | None:
         return tuple(e.render() for e in self.envs) if self.render_mode is not None else None

@@ -52,23 +52,13 @@ class VectorTrain:
         if self.worlds is not None:
             tw = self.worlds[robot]
             tw.steps = self.steps
-            swaps = tw.swaps
-            opts = tw.prepare(opts)
-            if tw.swaps != swaps:
-                self._refresh_caster(robot)
+            opts = tw.prepare(opts)  # a world swap: the vector env's batched cast follows it itself
         mask = np.zeros(self.num_envs, bool)
         mask[robot] = True
         seeds: list[int | None] = [None] * self.num_envs
         seeds[robot] = seed
         obs, _ = self.venv.reset(seed=seeds, options={**opts, "reset_mask": mask})
         return obs[robot]
-
-    def _refresh_caster(self, robot: int) -> None:
-        """A world swap gives the robot's SimCore a new 2-D caster; the vector env's batched cast still
-        holds the old one (AgvNavVectorEnv builds its LidarBatch once), so hand it the new one."""
-        batch = getattr(self.venv, "_batch", None)
-        if batch is not None:
-            batch.casters[robot] = self.venv.envs[robot].core.lidar2d
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         obs, rew, term, trunc, infos = self.venv.step(actions)

@@ -158,7 +158,7 @@ def test_generated_worlds_per_robot_and_the_batched_cast_follows_a_swap():
             lone.reset(seed=100 + ep, options={})
             names.append((venv.worlds[0].world_name, venv.worlds[1].world_name, lone.world_name))
             inner = venv.venv
-            assert all(inner._batch.casters[i] is inner.envs[i].core.lidar2d for i in range(2))
+            assert all(inner._caster_batch().casters[i] is inner.envs[i].core.lidar2d for i in range(2))
             ranges = inner._cast([0, 1])
             for i in range(2):
                 assert np.array_equal(ranges[i], inner.envs[i].core.exact_ranges("r0"))

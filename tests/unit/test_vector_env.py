@@ -56,8 +56,9 @@ def test_same_transitions_with_the_pybullet_caster():
 def test_one_batched_cast_per_step(monkeypatch):
     vec = AgvNavVectorEnv(3, "arena_dynamic")
     calls = []
-    orig = vec._batch.cast
-    monkeypatch.setattr(vec._batch, "cast", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    batch = vec._caster_batch()
+    orig = batch.cast
+    monkeypatch.setattr(batch, "cast", lambda *a, **k: calls.append(1) or orig(*a, **k))
     vec.reset(seed=0)  # (a reset scans its one robot on its own, as AgvNavEnv.reset does)
     monkeypatch.setattr("services.sim.lidar2d.Lidar2D.cast", lambda *a, **k: pytest.fail("a robot cast alone"))
     for _ in range(5):
@@ -107,3 +108,20 @@ def test_vector_env_contract():
     finally:
         vec.close()
     assert vec.closed
+
+
+def test_a_swapped_world_is_the_one_the_batched_cast_sees():
+    # training across generated worlds swaps a robot's world (AgvNavEnv.set_world, a new 2-D caster):
+    # the batched cast must cast against the new world, exactly as the robot's own caster does
+    vec = AgvNavVectorEnv(2, ["open8x8", "arena"])
+    try:
+        vec.reset(seed=0)
+        vec.envs[0].set_world("gen:clutter:seed=3:movers=0")
+        vec.reset(seed=1)
+        for _ in range(3):
+            vec.step(np.zeros((2, 2), np.float32))
+            got = vec._cast([0, 1])
+            for i in (0, 1):
+                np.testing.assert_array_equal(got[i], vec.envs[i].core.exact_ranges("r0"))
+    finally:
+        vec.close()
