@@ -12,7 +12,9 @@ Bresenham's algorithm draws). A return is marked ``hit_depth`` (half a cell) int
 the surface normal from its neighbouring returns: a surface on a cell boundary then marks the cell
 of the obstacle it belongs to, not the free cell in front of it, even when seen at a grazing angle.
 Each cell also keeps the mean of its returns' hit and surface points: the matcher aligns to the
-former, and a face that lies over a centimetre inside a neighbouring cell marks that cell too. Beams without a return (inf / NaN: a dropout or
+former, and a face that lies a margin inside a neighbouring cell marks that cell too (6 mm in the
+live map; at the end of a run fitted to where the site's faces lie against the lattice:
+``lattice_margin``). Beams without a return (inf / NaN: a dropout or
 nothing within range) say nothing. The grid grows, in whole cells on the 0.05 m lattice, whenever a
 scan reaches past its edge. As a map it is trinary with map_server's thresholds: p > 0.65 occupied,
 p < 0.196 free, else unknown.
@@ -80,7 +82,8 @@ class MapperConfig:
     max_range: float = 9.5        # m: returns at or past this are not used
     hit_depth: float = 0.025      # m: a return marks the point this far into its obstacle
     surface_cells: bool = True    # the map marks cells an obstacle's face only partly covers (LogOddsGrid.surface_cells)
-    surface_margin: float = 0.006  # m: ... when their mean face lies this far inside it (at 4 mm the warehouse's racks, on cell boundaries, gained cells under ~8 mm pose error)
+    surface_margin: float = 0.006  # m: ... when their mean face lies this far inside it (the live map's; at 4 mm the warehouse's racks, on cell boundaries, gained cells under ~8 mm pose error)
+    fit_surface_margin: bool = True  # at the end of a mapping run (Mapper.finalize) the margin is fitted to the map's faces (lattice_margin)
     normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching
@@ -191,6 +194,55 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range
 
 
 # ---------------------------------------------------------------------------- the grid
+def face_offsets(u: np.ndarray, v: np.ndarray, nx: np.ndarray, ny: np.ndarray, res: float,
+                 max_tilt: float = math.radians(10.0)) -> tuple[np.ndarray, np.ndarray]:
+    """(distances in m from mean surface points at lattice coordinates (u, v), in cells, to the
+    nearest lattice line across their face; whether the face's normal (nx, ny) lies within
+    ``max_tilt`` of an axis). Only an axis-aligned face can lie on a lattice line."""
+    norm = np.hypot(nx, ny)
+    along_x = np.abs(nx) >= np.abs(ny)
+    axis = (np.maximum(np.abs(nx), np.abs(ny)) > math.cos(max_tilt) * norm) & (norm > 0)
+    across = np.where(along_x, u, v)
+    frac = across - np.floor(across)
+    return np.minimum(frac, 1.0 - frac) * res, axis
+
+
+def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: int = 30,
+                   max_spread: float = 0.004, iterations: int = 50) -> tuple[float, float, float]:
+    """How far inside a cell a face's mean surface point must lie for the map to mark the cell
+    (LogOddsGrid.surface_cells), fitted to this map's faces. Returns (margin, w, s), all in m but w.
+
+    The world's raster marks every cell a shape overlaps, so the right call for a face measured t
+    inside a cell depends on where faces lie. Some sites sit on the map's lattice (walls on whole
+    0.05 m coordinates, as the shipped worlds'): a face on a lattice line overlaps neither cell, and
+    its measured offset is the pose's error alone. Elsewhere (a real building, the generated worlds)
+    a face lies anywhere in its cell. The distances ``offsets`` of the axis-aligned faces to the
+    nearest lattice line are fitted by EM as that mixture: a share w on the lines, their offsets a
+    half-normal of std s (at most ``max_spread``), the rest uniform over [0, res / 2]. A face
+    measured t inside a cell is then marked where it is more likely inside than not:
+        (1 - w) / res * Phi(t / s)  >  w * phi(t; s) + (1 - w) / res * (1 - Phi(t / s)).
+    With no faces on the lines (w = 0) that is t > 0: the mean surface point's own cell; with most
+    on them, a few s. Under ``min_faces`` faces: ``fallback``."""
+    from scipy.special import ndtr
+
+    d = np.asarray(offsets, np.float64)
+    if len(d) < min_faces:
+        return fallback, float("nan"), float("nan")
+    half = res / 2
+    w, s = 0.5, max_spread / 2
+    for _ in range(iterations):
+        on = w * 2.0 * np.exp(-0.5 * (d / s) ** 2) / (s * math.sqrt(2 * math.pi))
+        resp = on / (on + (1.0 - w) / half)
+        w = float(resp.mean())
+        s = min(max(math.sqrt(float((resp * d * d).sum()) / max(float(resp.sum()), 1e-12)), 1e-4), max_spread)
+    t = np.linspace(0.0, half, 251)
+    p_in = ndtr(t / s)
+    inside = (1.0 - w) / res * p_in
+    outside = w * np.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi)) + (1.0 - w) / res * (1.0 - p_in)
+    ok = inside > outside
+    return (float(t[np.argmax(ok)]) if ok.any() else half), w, s
+
+
 class LogOddsGrid:
     """Log-odds occupancy on a lattice of ``resolution`` (cell (r, c) covers x in
     [ox + c res, ox + (c+1) res), row 0 the lowest y, as common.grid); grows as needed."""
@@ -207,6 +259,7 @@ class LogOddsGrid:
         # (and, in channels 3-4, the sum of the measured surface points: see surface_cells)
         self.hits = np.zeros((n, n, 5), np.float32)
         self.updates = 0  # scans integrated
+        self.margin: float | None = None  # the surface margin once fitted (Mapper.finalize), else the config's
         self.shape_version = 0  # bumps when the grid grows (a field must be rebuilt)
         # grid cells (r0, r1, c0, c1) whose occupied state changed since the field last caught up
         self.dirty: tuple[int, int, int, int] | None = None
@@ -306,8 +359,6 @@ class LogOddsGrid:
         point (the mean of many returns: a few mm, where one return is +-1 cm) lies in a
         neighbouring cell, at least ``margin`` inside it, that cell holds the obstacle's face too
         (a face 1-2 cm into a cell, which the marks half a cell behind it step over)."""
-        if margin is None:
-            margin = self.cfg.surface_margin
         occ = self.occupied()
         h = self.hits
         r, c = np.nonzero(occ & (h[..., 2] >= min_hits))
@@ -319,12 +370,27 @@ class LogOddsGrid:
         res = self.cfg.resolution
         u = (sx - self.origin[0]) / res
         v = (sy - self.origin[1]) / res
+        if margin is None:
+            margin = self.cfg.surface_margin if self.margin is None else self.margin
         sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * res >= margin
         moved = ((sr != r) | (sc != c)) & inside & (np.abs(sr - r) <= 1) & (np.abs(sc - c) <= 1)
         ok = moved & (sr >= 0) & (sr < occ.shape[0]) & (sc >= 0) & (sc < occ.shape[1])
         out[sr[ok], sc[ok]] = True
         return out & ~occ
+
+    def fitted_margin(self, min_hits: int = 4) -> float:
+        """The surface margin fitted to this map's axis-aligned faces (lattice_margin; the live
+        ``surface_margin`` where too few are mapped)."""
+        h = self.hits
+        r, c = np.nonzero(self.occupied() & (h[..., 2] >= min_hits))
+        n = h[r, c, 2]
+        sx, sy = h[r, c, 3] / n, h[r, c, 4] / n
+        res = self.cfg.resolution
+        # the mean hit point lies hit_depth behind the mean surface point, along the face's normal
+        off, axis = face_offsets((sx - self.origin[0]) / res, (sy - self.origin[1]) / res,
+                                 h[r, c, 0] / n - sx, h[r, c, 1] / n - sy, res)
+        return lattice_margin(off[axis], res, self.cfg.surface_margin)[0]
 
     def trinary(self) -> np.ndarray:
         data = np.full(self.L.shape, UNKNOWN, np.int8)
@@ -945,9 +1011,14 @@ class Mapper:
 
     def finalize(self) -> None:
         """The end of a mapping run: one optimisation over the loop edges still pending (those
-        whose error was too small to trigger one), and the map drawn again."""
+        whose error was too small to trigger one), the map drawn again, and its surface margin
+        fitted to its faces (``fit_surface_margin``)."""
         if self.cfg.loop_closure and len(self.graph):
             self._optimize_if_needed(final=True)
+        if self.cfg.fit_surface_margin and self.grid is not None:
+            # over the whole site's faces: where they lie against the lattice (lattice_margin). The
+            # live map keeps the fixed margin, so the exploration does not change with the fit
+            self.grid.margin = self.grid.fitted_margin()
 
 
 # ---------------------------------------------------------------------------- localisation

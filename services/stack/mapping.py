@@ -76,6 +76,8 @@ class ExploreResult:
     update_ms: list[float] = field(default_factory=list)
     match_ms: list[float] = field(default_factory=list)
     scores_before_loops: MapScores | None = None  # the map before the final loop-closing optimisation
+    scores_fixed_margin: MapScores | None = None  # after it, with the live map's surface margin (not the fitted one)
+    surface_margin: float | None = None  # m: the final map's surface margin, fitted to its faces (LogOddsGrid.fitted_margin)
     nodes: int = 0                  # the pose graph's key scans
     loop_edges: int = 0
 
@@ -242,6 +244,11 @@ class Explorer:
         res.scores_before_loops = self.scores()
         self.mapper.finalize()
         res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
+        grid = self.mapper.grid
+        if grid is not None and grid.margin is not None:
+            res.surface_margin, grid.margin = grid.margin, None
+            res.scores_fixed_margin = self.scores()
+            grid.margin = res.surface_margin
         res.grid = self.mapper.map(crop=True)  # type: ignore[assignment]
         res.scores = self.scores()
         res.wall_time = time.perf_counter() - t_wall

@@ -15,7 +15,9 @@ from services.mapper.core import (
     MapperConfig,
     ScanMatcher,
     compose,
+    face_offsets,
     inverse,
+    lattice_margin,
     trace_cells,
 )
 
@@ -272,17 +274,60 @@ def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
         assert t[int(r), int(c_in)] == OCCUPIED
 
 
-def test_a_face_a_few_mm_into_a_cell_marks_it_at_the_default_margin():
+def test_off_the_lattice_a_face_a_few_mm_into_a_cell_marks_it():
     """A face at x = 3.042 covers 8 mm of the cell [3.0, 3.05) (the world's raster marks any
-    overlap; the generated worlds' walls often lie so): the mean surface point, good to ~1 mm, marks
-    it with the default 6 mm margin, where the old 1 cm margin left it free."""
+    overlap). In a room whose walls lie off the lattice, as a real site's and the generated worlds'
+    do, the margin fitted at the end of a run (lattice_margin: no faces on the lattice lines) is under
+    a millimetre, so the mean surface point marks the cell; a fixed 1 cm margin would leave it free."""
     rng = np.random.default_rng(2)
     g = LogOddsGrid(MapperConfig(), center=(0.0, 0.0))
-    room = (-3.0, -2.0, 3.042, 2.0)
+    room = (-3.013, -2.027, 3.042, 2.018)
     for k in range(8):
         p = (0.0, 0.3 * (k - 4) / 4, 0.2 * (k - 4) / 4)
         g.integrate(p, cast(p, room=room, boxes=()) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+    g.margin = g.fitted_margin()  # what Mapper.finalize does
+    assert g.margin < 0.001
     r, c = g.cell(3.025, 0.0)
     assert g.surface_cells()[int(r), int(c)]
     assert g.trinary()[int(r), int(c)] == OCCUPIED
     assert not g.surface_cells(margin=0.01)[int(r), int(c)]
+
+
+def _margin_by_hand(w: float, s: float, res: float = 0.05) -> float:
+    """The smallest t where (1-w)/res Phi(t/s) > w phi(t; s) + (1-w)/res (1 - Phi(t/s)), by bisection."""
+    def f(t: float) -> float:
+        phi = math.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi))
+        cdf = 0.5 * (1 + math.erf(t / (s * math.sqrt(2))))
+        return (1 - w) / res * cdf - w * phi - (1 - w) / res * (1 - cdf)
+    lo, hi = 0.0, res / 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if f(mid) > 0 else (mid, hi)
+    return hi
+
+
+def test_lattice_margin_fits_where_the_faces_lie():
+    rng = np.random.default_rng(0)
+    # faces anywhere in their cells: none on the lines, the mean surface point's own cell decides
+    m, w, _ = lattice_margin(rng.uniform(0.0, 0.025, 2000), 0.05, fallback=0.006)
+    assert w < 0.05 and m <= 0.0005
+    # 80 % of the faces on lattice lines, measured with 1.5 mm of error: the fit finds the mixture,
+    # and its margin is the hand-solved one for w = 0.8, s = 1.5 mm (about 4.4 mm)
+    d = np.r_[np.abs(rng.normal(0.0, 0.0015, 1600)), rng.uniform(0.0, 0.025, 400)]
+    m, w, s = lattice_margin(d, 0.05, fallback=0.006)
+    assert abs(w - 0.8) < 0.03 and abs(s - 0.0015) < 0.0002
+    assert abs(m - _margin_by_hand(0.8, 0.0015)) < 3e-4 and 0.003 < m < 0.006
+    # every face on a line: a neighbouring cell is never the face's (the margin is half a cell)
+    m, w, _ = lattice_margin(np.abs(rng.normal(0.0, 0.0015, 500)), 0.05, fallback=0.006)
+    assert w > 0.97 and m >= 0.02
+    # too few faces to fit: the fallback
+    assert lattice_margin(np.full(10, 0.01), 0.05, fallback=0.006)[0] == 0.006
+
+
+def test_face_offsets_measure_across_the_face_and_keep_only_axis_aligned_faces():
+    # cell coordinates: a face at u = 10.3 (normal along x) is 0.3 cells = 15 mm from the line u = 10;
+    # at v = 4.9 (normal along y) 0.1 cell = 5 mm from v = 5; one tilted by 45 degrees is not kept
+    off, axis = face_offsets(np.array([10.3, 7.5, 2.2]), np.array([3.5, 4.9, 1.1]),
+                             np.array([1.0, 0.0, 1.0]), np.array([0.0, -1.0, 1.0]), 0.05)
+    np.testing.assert_allclose(off[:2], [0.015, 0.005], atol=1e-12)
+    assert axis.tolist() == [True, True, False]
