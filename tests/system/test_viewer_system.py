@@ -58,6 +58,7 @@ class Client:
         self.decoders: dict[int, object] = {}
         self.decoded: dict[str, list] = {}
         self.sub_of: dict[int, int] = {}  # subscription id -> channel id
+        self.since: dict[int, float] = {}  # channel id -> when last subscribed
         info = json.loads(ws.recv(timeout=10))
         assert info["op"] == "serverInfo" and ws.subprotocol in SUBPROTOCOLS
 
@@ -90,12 +91,25 @@ class Client:
             schema = base64.b64decode(raw) if c["schemaEncoding"] == "protobuf" else raw.encode()
             assert c["encoding"] == {"protobuf": "protobuf", "jsonschema": "json"}[c["schemaEncoding"]]
             self.decoders[cid] = decoder(c["schemaName"], c["schemaEncoding"], schema)
+            self.since[cid] = time.monotonic()
             self.sub_of[len(self.sub_of) + 1] = cid
             subs.append({"id": len(self.sub_of), "channelId": cid})
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
     def advertised(self) -> dict[str, str]:
         return {c["topic"]: c["schemaName"] for c in self.channels.values()}
+
+    def resubscribe_silent(self, after: float = 5.0) -> None:
+        """Subscribe again to each channel advertised over ``after`` s ago that has sent nothing. The
+        SDK's server can take a subscription that arrives right after a new channel's advertisement
+        before it has registered the channel for this client ("attempted to subscribe to unknown
+        channel" in its log; the sort of race foxglove-sdk#533 fixes for on_subscribe), and then
+        drops it: a client that asks again is served."""
+        now = time.monotonic()
+        stale = [c for cid, c in self.channels.items()
+                 if now - self.since.get(cid, now) > after and not self.decoded.get(c["topic"])]
+        if stale:
+            self._subscribe(stale)
 
 
 def test_a_foxglove_client_decodes_every_channel_of_a_lockstep_stack(rendezvous, keys):
@@ -126,6 +140,7 @@ def test_a_foxglove_client_decodes_every_channel_of_a_lockstep_stack(rendezvous,
                 if want <= set(adv) and all(client.decoded.get(t) for t in adv):
                     break
                 client.pump()
+                client.resubscribe_silent()
         adv, decoded = client.advertised(), client.decoded
         missing = sorted(want - set(adv)) + sorted(t for t in adv if not decoded.get(t))
         assert not missing, f"never advertised or decoded: {missing}; log tail:\n" + "".join(lines[-30:])
