@@ -70,6 +70,20 @@ def logit(p: float) -> float:
 
 
 @dataclass(frozen=True)
+class HeadingFilterConfig:
+    """A Kalman filter on [heading, drift] (the gyro-like bias of wheel odometry's heading, rad/s)
+    that predicts each scan's heading from the odometry with its drift taken out, and takes the
+    scan match as its measurement. Its predicted variance is the match's heading prior, so the
+    match corrects the heading only as far as its own information outweighs the odometry's."""
+
+    drift: float = 0.0                       # rad/s: the drift to start from (the first pass's fit)
+    drift_std: float = math.radians(0.02)    # rad/s: ... and its std
+    drift_walk: float = math.radians(0.01)   # rad/s per sqrt(s): how fast the drift itself may change
+    heading_noise: float = math.radians(0.016)  # rad per scan, the odometry's heading noise driving straight
+    turn_noise: float = 0.04                 # ... and per rad turned (2 sigma of 2 % velocity error)
+
+
+@dataclass(frozen=True)
 class MapperConfig:
     resolution: float = 0.05
     # log-odds per observation: a hit p = 0.7, a pass p = 0.4 (gmapping / OctoMap's usual values)
@@ -112,6 +126,11 @@ class MapperConfig:
     # drawn again from every scan at its corrected pose when an optimisation moves the nodes
     loop_closure: bool = True
     graph: GraphConfig = GraphConfig()
+    # at the end of a run (Mapper.finalize), the scans mapped again with the odometry's heading drift
+    # taken out by a Kalman filter (HeadingFilter), the more self-consistent map kept. It keeps every
+    # scan until then: agv map turns it on, the long-running mapper node leaves it off
+    second_pass: bool = False
+    heading_filter: HeadingFilterConfig | None = None  # on in the second pass: the live map runs without
 
     @property
     def l_occ_thresh(self) -> float:
@@ -785,6 +804,11 @@ class Mapper:
         self._pending_loops = 0  # loop edges since the last optimisation
         self.n_optimized = 0
         self.n_rebuilt = 0
+        self._log: list[tuple] = []  # every scan as update() got it, and its estimate's heading (second_pass)
+        self._filter: HeadingFilter | None = (HeadingFilter(self.cfg.heading_filter)
+                                              if self.cfg.heading_filter is not None else None)
+        self.second_pass_kept = False  # finalize took the second pass's map
+        self.consistency_scores: tuple[float, float] | None = None  # (first, second pass)
 
     def reset(self) -> None:
         self.__post_init__()
@@ -801,6 +825,18 @@ class Mapper:
 
     def update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
                angles: np.ndarray, range_min: float = 0.0) -> Estimate:
+        raw_odom = odom
+        if self._filter is not None:
+            # the odometry with the filter's drift taken out; its heading variance is the match's prior
+            odom = self._filter.predict(stamp, odom)
+            self.matcher.cfg = replace(self.cfg, prior_theta=self._filter.heading_std)
+        est = self._update(stamp, odom, ranges, angles, range_min)
+        if self.cfg.second_pass:
+            self._log.append((stamp, raw_odom, np.asarray(ranges), np.asarray(angles), range_min, est.theta))
+        return est
+
+    def _update(self, stamp: float, odom: tuple[float, float, float], ranges: np.ndarray,
+                angles: np.ndarray, range_min: float = 0.0) -> Estimate:
         cfg = self.cfg
         pred = self.pose_of(odom)
         if self.grid is None:
@@ -830,6 +866,9 @@ class Mapper:
             est, cov = m.pose, m.cov
             self._unmatched = 0.0
             self.n_matched += 1
+            if self._filter is not None and self._field is not None and pts is not None:
+                info, _ = self.matcher.information(self._field, est, pts)
+                self._filter.correct(wrap(est[2] - pred[2]), info, cfg.prior_xy)
         else:
             self._unmatched += moved
             g = cfg.unmatched_growth * self._unmatched
@@ -1015,10 +1054,107 @@ class Mapper:
         fitted to its faces (``fit_surface_margin``)."""
         if self.cfg.loop_closure and len(self.graph):
             self._optimize_if_needed(final=True)
+        if self.cfg.second_pass and self.match_scans and len(self._log) >= 50:
+            self._second_pass()
         if self.cfg.fit_surface_margin and self.grid is not None:
             # over the whole site's faces: where they lie against the lattice (lattice_margin). The
             # live map keeps the fixed margin, so the exploration does not change with the fit
             self.grid.margin = self.grid.fitted_margin()
+
+
+    def fitted_drift(self) -> float:
+        """The odometry's heading drift (rad/s) over the run: the least-squares slope of the
+        odometry's heading minus the estimate's, against time."""
+        t = np.array([r[0] for r in self._log])
+        d = np.unwrap(np.array([r[1][2] - r[5] for r in self._log]))
+        if len(t) < 2 or np.ptp(t) <= 0:
+            return 0.0
+        return float(np.polyfit(t - t[0], d, 1)[0])
+
+    def consistency(self, every: int = 5) -> float:
+        """How well the map explains its own scans: the mean fine likelihood-field value of every
+        ``every``-th kept scan's points at its final pose (higher: walls drawn once, not smeared or
+        doubled by a drifted pose). Needs loop_closure (the scans kept against their nodes)."""
+        if self.grid is None or not self._scans:
+            return 0.0
+        f = LikelihoodField(self.grid)
+        X = self.graph.poses
+        vals = []
+        for k, rel, ranges, angles, range_min in self._scans[::every]:
+            x, y, th = apply(tuple(X[k]), rel)
+            pts = self.points(ranges, angles, range_min)
+            if len(pts):
+                c, s = math.cos(th), math.sin(th)
+                vals.append(float(f.value(x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]).mean()))
+        return float(np.mean(vals)) if vals else 0.0
+
+    def _second_pass(self) -> None:
+        """Map every scan again with the heading filter, started from the drift this run's
+        estimates show, and keep whichever map explains its scans better (``consistency``). Where
+        the pose drifted along unmapped corridors (a maze) the filter holds it; where the matches
+        held it already (an open warehouse) the first map stays."""
+        if not self.cfg.loop_closure:
+            return
+        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False,
+                      heading_filter=HeadingFilterConfig(drift=self.fitted_drift()))
+        other = Mapper(cfg, clock=self.clock)
+        for stamp, odom, ranges, angles, range_min, _ in self._log:
+            other.update(stamp, odom, ranges, angles, range_min)
+        other.finalize()
+        first, second = self.consistency(), other.consistency()
+        self.consistency_scores = (first, second)
+        if second > first:
+            log, scores = self._log, self.consistency_scores
+            self.__dict__.update({k: v for k, v in other.__dict__.items() if k != "cfg"})
+            self._log, self.consistency_scores, self.second_pass_kept = log, scores, True
+
+
+class HeadingFilter:
+    """The Kalman filter of HeadingFilterConfig: state [heading error, drift], the odometry's
+    heading increment minus drift * dt as the motion, the match's heading as the measurement."""
+
+    def __init__(self, cfg: HeadingFilterConfig) -> None:
+        self.cfg = cfg
+        self.drift = cfg.drift
+        self.P = np.diag([0.0, cfg.drift_std ** 2])
+        self._last: tuple[float, tuple[float, float, float]] | None = None  # (stamp, raw odometry)
+        self._corrected: tuple[float, float, float] | None = None
+
+    @property
+    def heading_std(self) -> float:
+        return float(math.sqrt(max(self.P[0, 0], 1e-12)))
+
+    def predict(self, stamp: float, odom: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The odometry pose with the drift taken out (integrated from the first one)."""
+        if self._last is None or self._corrected is None:
+            self._last, self._corrected = (stamp, odom), odom
+            return odom
+        t0, o0 = self._last
+        dt = max(stamp - t0, 0.0)
+        inc = list(relative(o0, odom))
+        turn = abs(inc[2])
+        inc[2] -= self.drift * dt
+        self._corrected = apply(self._corrected, (inc[0], inc[1], inc[2]))
+        self._last = (stamp, odom)
+        c = self.cfg
+        F = np.array([[1.0, -dt], [0.0, 1.0]])
+        Q = np.diag([c.heading_noise ** 2 + (c.turn_noise * turn) ** 2, c.drift_walk ** 2 * dt])
+        self.P = F @ self.P @ F.T + Q
+        return self._corrected
+
+    def correct(self, innovation: float, info: np.ndarray, prior_xy: float) -> None:
+        """The match moved the heading by ``innovation`` from the prediction, with the prediction
+        as its prior; ``info`` is its ICP information (ScanMatcher.information). The data-only
+        heading measurement follows from the two, and updates the drift through their correlation."""
+        # the heading's information, its x, y marginalised with their prior
+        hxy = info[:2, :2] + np.eye(2) / prior_xy ** 2
+        h = float(info[2, 2] - info[2, :2] @ np.linalg.solve(hxy, info[:2, 2]))
+        if h <= 1e-6 or self.P[0, 0] <= 1e-18:  # no heading information, or a prediction already exact
+            return
+        z = innovation * (h + 1.0 / self.P[0, 0]) / h  # the heading the data alone say, less the prediction
+        K = self.P[:, 0] / (self.P[0, 0] + 1.0 / h)
+        self.drift += float(K[1] * z)
+        self.P = self.P - np.outer(K, self.P[0, :])
 
 
 # ---------------------------------------------------------------------------- localisation

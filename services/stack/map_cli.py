@@ -92,6 +92,8 @@ def register(app: typer.Typer) -> None:
             "iou_before_loop_closure": round(res.scores_before_loops.iou, 4) if res.scores_before_loops else None,
             "iou_fixed_margin": round(res.scores_fixed_margin.iou, 4) if res.scores_fixed_margin else None,
             "surface_margin_mm": round(1000 * res.surface_margin, 2) if res.surface_margin is not None else None,
+            "second_pass_kept": res.second_pass_kept,
+            "consistency": [round(c, 5) for c in res.consistency] if res.consistency else None,
             "pose_graph_nodes": res.nodes, "loop_edges": res.loop_edges,
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),

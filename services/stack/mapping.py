@@ -50,7 +50,7 @@ class ExploreConfig:
     lidar_noise: bool = True
     movers: bool = True             # False: the world's movers are left out (a static site)
     frontier: FrontierConfig = FrontierConfig()
-    mapper: MapperConfig = MapperConfig()
+    mapper: MapperConfig = MapperConfig(second_pass=True)  # a run ends: finalize maps its scans again
     mover_sense_range: float = 6.0  # m: returns tracked for movers (their returns stay out of the map)
     mover_mask_margin: float = 0.15  # m beyond a tracked mover's radius whose returns stay out of the map
     lane_plan_margin: float = 0.3   # m: plans keep this beyond a lane's discs (+ the robot's inflation) where they can
@@ -78,6 +78,8 @@ class ExploreResult:
     scores_before_loops: MapScores | None = None  # the map before the final loop-closing optimisation
     scores_fixed_margin: MapScores | None = None  # after it, with the live map's surface margin (not the fitted one)
     surface_margin: float | None = None  # m: the final map's surface margin, fitted to its faces (LogOddsGrid.fitted_margin)
+    second_pass_kept: bool = False  # the final map is the second pass's (Mapper._second_pass: the heading filter's)
+    consistency: tuple[float, float] | None = None  # (first pass, second pass): how well each map explains its scans
     nodes: int = 0                  # the pose graph's key scans
     loop_edges: int = 0
 
@@ -244,6 +246,7 @@ class Explorer:
         res.scores_before_loops = self.scores()
         self.mapper.finalize()
         res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
+        res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
         grid = self.mapper.grid
         if grid is not None and grid.margin is not None:
             res.surface_margin, grid.margin = grid.margin, None

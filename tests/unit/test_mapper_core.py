@@ -9,6 +9,8 @@ import pytest
 
 from common.grid import FREE, OCCUPIED, UNKNOWN
 from services.mapper.core import (
+    HeadingFilter,
+    HeadingFilterConfig,
     LikelihoodField,
     LogOddsGrid,
     Mapper,
@@ -255,6 +257,52 @@ def test_mapper_takes_the_drift_out_of_the_odometry():
     assert max(errs) < 0.05, max(errs)
     assert odom_errs[-1] > 0.1  # the odometry alone did drift
     assert mp.n_matched > 250
+
+
+def test_the_heading_filter_learns_a_constant_drift():
+    """Odometry whose heading drifts 0.5 deg/s, matches that give the true heading with 0.03 degree
+    of noise (their information h = 1 / sigma^2): the filter's drift reaches the odometry's, and its
+    corrected odometry keeps the heading the match would have given."""
+    rng = np.random.default_rng(3)
+    drift, dt, sigma = math.radians(0.5), 0.1, math.radians(0.03)
+    f = HeadingFilter(HeadingFilterConfig(drift=0.0, drift_std=math.radians(1.0)))
+    truth, odom, est_th = 0.0, (0.0, 0.0, 0.0), 0.0
+    info = np.diag([1e6, 1e6, 1.0 / sigma ** 2])
+    for k in range(600):  # 60 s, turning slowly
+        w = 0.2 * math.sin(k / 50)
+        truth += w * dt
+        odom = compose(odom, (0.02, 0.0, (w + drift) * dt))
+        pred = f.predict(k * dt, odom)
+        # the mapper's estimate tracks the corrected odometry through its correction; here the
+        # correction is the difference itself: the innovation is the truth (+ noise) minus the prediction
+        innovation = math.remainder(truth + rng.normal(0.0, sigma) - (pred[2] + est_th), 2 * math.pi)
+        before = f.heading_std
+        f.correct(innovation, info, 0.02)
+        est_th += innovation * (1 / sigma ** 2) / (1 / sigma ** 2 + 1 / before ** 2)  # what the ICP with this prior gives
+    assert abs(f.drift - drift) < math.radians(0.02), math.degrees(f.drift)
+    assert f.heading_std < math.radians(0.05)
+
+
+def test_the_second_pass_fits_the_drift_and_keeps_the_more_consistent_map():
+    """The drifting drive of the test above, mapped with second_pass: the fitted drift is the
+    odometry's 0.5 deg/s, and finalize keeps the map whose scans fit it best."""
+    mp = Mapper(MapperConfig(second_pass=True))
+    rng = np.random.default_rng(0)
+    truth = odom = (1.0, -1.6, 0.0)
+    dt, drift = 0.1, math.radians(0.5)
+    for k in range(200):
+        v, w = 0.2, 0.25
+        nx = compose(truth, (v * dt, 0.0, w * dt))
+        odom = compose(odom, (v * 1.02 * dt, 0.0, (w + drift) * dt))
+        truth = nx
+        mp.update(k * dt, odom, cast(nx) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+    assert abs(mp.fitted_drift() - drift) < math.radians(0.05), math.degrees(mp.fitted_drift())
+    first = mp.consistency()
+    mp.finalize()
+    assert mp.consistency_scores is not None and mp.consistency_scores[0] == pytest.approx(first)
+    assert mp.consistency() == pytest.approx(max(mp.consistency_scores))
+    assert mp.second_pass_kept == (mp.consistency_scores[1] > mp.consistency_scores[0])
+    assert mp.grid is not None and mp.grid.margin is not None  # the margin fitted after the pass
 
 
 def test_a_face_inside_a_cell_marks_that_cell_and_one_on_a_boundary_no_more():
