@@ -373,26 +373,29 @@ class LogOddsGrid:
     def free(self) -> np.ndarray:
         return self.L < self.cfg.l_free_thresh
 
+    def _faces(self, min_hits: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The occupied cells with ``min_hits`` returns or more: their (rows, cols), the mean
+        surface point of each in lattice coordinates (u, v, in cells), and their count."""
+        h = self.hits
+        r, c = np.nonzero(self.occupied() & (h[..., 2] >= min_hits))
+        n = h[r, c, 2]
+        res = self.cfg.resolution
+        return r, c, (h[r, c, 3] / n - self.origin[0]) / res, (h[r, c, 4] / n - self.origin[1]) / res, n
+
     def surface_cells(self, min_hits: int = 4, margin: float | None = None) -> np.ndarray:
         """Cells an obstacle only partly covers: where an occupied cell's mean measured surface
         point (the mean of many returns: a few mm, where one return is +-1 cm) lies in a
         neighbouring cell, at least ``margin`` inside it, that cell holds the obstacle's face too
         (a face 1-2 cm into a cell, which the marks half a cell behind it step over)."""
         occ = self.occupied()
-        h = self.hits
-        r, c = np.nonzero(occ & (h[..., 2] >= min_hits))
         out = np.zeros(occ.shape, bool)
+        r, c, u, v, _ = self._faces(min_hits)
         if not len(r):
             return out
-        n = h[r, c, 2]
-        sx, sy = h[r, c, 3] / n, h[r, c, 4] / n
-        res = self.cfg.resolution
-        u = (sx - self.origin[0]) / res
-        v = (sy - self.origin[1]) / res
         if margin is None:
             margin = self.cfg.surface_margin if self.margin is None else self.margin
         sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-        inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * res >= margin
+        inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * self.cfg.resolution >= margin
         moved = ((sr != r) | (sc != c)) & inside & (np.abs(sr - r) <= 1) & (np.abs(sc - c) <= 1)
         ok = moved & (sr >= 0) & (sr < occ.shape[0]) & (sc >= 0) & (sc < occ.shape[1])
         out[sr[ok], sc[ok]] = True
@@ -401,14 +404,12 @@ class LogOddsGrid:
     def fitted_margin(self, min_hits: int = 4) -> float:
         """The surface margin fitted to this map's axis-aligned faces (lattice_margin; the live
         ``surface_margin`` where too few are mapped)."""
-        h = self.hits
-        r, c = np.nonzero(self.occupied() & (h[..., 2] >= min_hits))
-        n = h[r, c, 2]
-        sx, sy = h[r, c, 3] / n, h[r, c, 4] / n
-        res = self.cfg.resolution
+        r, c, u, v, n = self._faces(min_hits)
+        h, res = self.hits, self.cfg.resolution
         # the mean hit point lies hit_depth behind the mean surface point, along the face's normal
-        off, axis = face_offsets((sx - self.origin[0]) / res, (sy - self.origin[1]) / res,
-                                 h[r, c, 0] / n - sx, h[r, c, 1] / n - sy, res)
+        nx = h[r, c, 0] / n - (u * res + self.origin[0])
+        ny = h[r, c, 1] / n - (v * res + self.origin[1])
+        off, axis = face_offsets(u, v, nx, ny, res)
         return lattice_margin(off[axis], res, self.cfg.surface_margin)[0]
 
     def trinary(self) -> np.ndarray:
