@@ -46,6 +46,13 @@ graph, tied to the one before by this match's increment and to old nodes in sigh
 against their scans alone; ``finalize`` optimises the graph and draws the map again from every scan
 at its node's corrected pose. The live pose is this module's (the graph corrects the map after the
 fact, unless ``GraphConfig.online``).
+
+**The site's axes** (``site_axes``, at the end of a run): most buildings are rectilinear, and a
+scan of one gives its own heading modulo 90 degrees, with no reference to the map and so no drift
+(``axis_rotation``: the rotation that lines its returns up with two perpendicular axes). Where the
+graph's headings disagree with these measurements by more than their noise explains (a maze's
+corridors, each drifting the heading a little more), they go into one more optimisation as unary
+heading factors (graph.HeadingPriors) and the map is drawn again.
 """
 
 from __future__ import annotations
@@ -62,7 +69,7 @@ from common.geometry import compose_pose as compose
 from common.geometry import inverse_pose as inverse
 from common.geometry import wrap_angle as wrap
 from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
-from services.mapper.graph import GraphConfig, PoseGraph, apply, information, relative
+from services.mapper.graph import GraphConfig, HeadingPriors, PoseGraph, apply, information, relative
 
 
 def logit(p: float) -> float:
@@ -81,6 +88,22 @@ class HeadingFilterConfig:
     drift_walk: float = math.radians(0.01)   # rad/s per sqrt(s): how fast the drift itself may change
     heading_noise: float = math.radians(0.016)  # rad per scan, the odometry's heading noise driving straight
     turn_noise: float = 0.04                 # ... and per rad turned (2 sigma of 2 % velocity error)
+
+
+@dataclass(frozen=True)
+class SiteAxesConfig:
+    """The site's axes as a heading reference at the end of a run (Mapper._site_axes, axis_rotation)."""
+
+    window: float = math.radians(2.0)   # searched +- round the node's heading
+    step: float = math.radians(0.05)
+    bin: float = 0.01                   # m: the projections' histogram
+    min_points: int = 40                # returns in the scan
+    min_peak: float = 1.15              # the best rotation's sharpness over the window's median: a clear peak, or none
+    min_nodes: int = 20                 # nodes measured, else nothing is done
+    trigger: float = math.radians(0.25)  # the 90th percentile of |heading - measurement| that calls for it (the measurements' own p90 is ~0.15 degrees)
+    std: float = math.radians(0.5)      # a measurement's weight (weak: the chain keeps the node-to-node detail, the axes the long run)
+    gate: float = math.radians(1.0)     # a measurement further than this from its node is an outlier (a skewed box)
+    iterations: int = 10
 
 
 @dataclass(frozen=True)
@@ -131,6 +154,7 @@ class MapperConfig:
     # scan until then: agv map turns it on, the long-running mapper node leaves it off
     second_pass: bool = False
     heading_filter: HeadingFilterConfig | None = None  # on in the second pass: the live map runs without
+    site_axes: SiteAxesConfig | None = SiteAxesConfig()  # at the end of a run (finalize); None: off
 
     @property
     def l_occ_thresh(self) -> float:
@@ -210,6 +234,51 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range
     pts = np.stack([px[idx] + d * nx, py[idx] + d * ny], 1)
     end = np.stack([px[idx], py[idx]], 1)
     return idx, pts, end
+
+
+def axis_sharpness(x: np.ndarray, y: np.ndarray, rotations: np.ndarray, bin_: float) -> np.ndarray:
+    """For each rotation, how sharply the points rotated by it project onto the two axes: the sum
+    of squared counts of their x and of their y in ``bin_`` bins, each point split between its two
+    nearest bins (so the score varies smoothly with the rotation). A wall along an axis puts all
+    its points in one or two bins; turned off it by a degree, it spreads them."""
+    c, s = np.cos(rotations)[:, None], np.sin(rotations)[:, None]
+    out = np.zeros(len(rotations))
+    rows = np.arange(len(rotations))[:, None]
+    for w in (c * x - s * y, s * x + c * y):
+        u = (w - w.min()) / bin_
+        q = np.floor(u).astype(np.int64)
+        f = u - q
+        nb = int(q.max()) + 2
+        flat = q + rows * nb
+        h = (np.bincount(flat.ravel(), (1.0 - f).ravel(), len(rotations) * nb)
+             + np.bincount((flat + 1).ravel(), f.ravel(), len(rotations) * nb))
+        out += (h * h).reshape(len(rotations), nb).sum(axis=1)
+    return out
+
+
+def axis_rotation(ranges: np.ndarray, angles: np.ndarray, guess: float, cfg: SiteAxesConfig = SiteAxesConfig(),
+                  max_range: float = 9.5) -> float | None:
+    """The rotation within ``cfg.window`` of ``guess`` that lines the scan's returns (robot frame)
+    up with two perpendicular axes (axis_sharpness, then a parabola through the best step and its
+    neighbours); for a scan taken at heading theta in a site whose walls run along the map's axes
+    it is theta modulo 90 degrees. None when the scan has too few returns or no clear peak (a
+    cluttered or round site)."""
+    r = np.asarray(ranges, np.float64)
+    a = np.asarray(angles, np.float64)
+    ok = np.isfinite(r) & (r < max_range)
+    if ok.sum() < cfg.min_points:
+        return None
+    x, y = r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])
+    n = int(round(cfg.window / cfg.step))
+    rots = guess + np.arange(-n, n + 1) * cfg.step
+    sc = axis_sharpness(x, y, rots, cfg.bin)
+    k = int(np.argmax(sc))
+    if k == 0 or k == len(sc) - 1 or sc[k] < cfg.min_peak * float(np.median(sc)):
+        return None
+    den = sc[k - 1] - 2 * sc[k] + sc[k + 1]
+    if den >= 0:
+        return None
+    return float(rots[k] + 0.5 * (sc[k - 1] - sc[k + 1]) / den * cfg.step)
 
 
 # ---------------------------------------------------------------------------- the grid
@@ -810,6 +879,8 @@ class Mapper:
                                               if self.cfg.heading_filter is not None else None)
         self.second_pass_kept = False  # finalize took the second pass's map
         self.consistency_scores: tuple[float, float] | None = None  # (first, second pass)
+        self.axes_residual: float | None = None  # rad: the p90 of |node heading - site-axes measurement| (finalize)
+        self.axes_applied = False  # finalize optimised the graph with the site's axes
 
     def reset(self) -> None:
         self.__post_init__()
@@ -1057,11 +1128,49 @@ class Mapper:
             self._optimize_if_needed(final=True)
         if self.cfg.second_pass and self.match_scans and len(self._log) >= 50:
             self._second_pass()
+        if self.cfg.site_axes is not None and self.cfg.loop_closure and self.match_scans:
+            self._site_axes(self.cfg.site_axes)
         if self.cfg.fit_surface_margin and self.grid is not None:
             # over the whole site's faces: where they lie against the lattice (lattice_margin). The
             # live map keeps the fixed margin, so the exploration does not change with the fit
             self.grid.margin = self.grid.fitted_margin()
 
+    def _site_axes(self, ac: SiteAxesConfig) -> None:
+        """Each node's heading modulo 90 degrees from its own scan (axis_rotation), the axes'
+        direction in the map from them, weighed toward node 0; when the graph's headings disagree with
+        them by ``trigger`` (their p90), one more optimisation with them as heading factors, and the
+        map drawn again."""
+        g = self.graph
+        if len(g) < ac.min_nodes:
+            return
+        z = np.full(len(g), np.nan)
+        for k, scans in enumerate(self._node_scans):
+            if not scans:
+                continue
+            _, rel, ranges, angles, _ = self._scans[scans[0]]
+            p = axis_rotation(ranges, angles, float(g.poses[k, 2] + rel[2]), ac, self.cfg.max_range)
+            if p is not None:
+                z[k] = p - rel[2]  # the node's own heading, less the axes' direction
+        ok = np.isfinite(z)
+        if ok.sum() < ac.min_nodes:
+            return
+        # the axes' direction in the map's frame (node 0's, held fixed): every node's measurement
+        # against its heading, weighed by how closely the chain ties that heading to node 0's, as
+        # a joint fit would: a measurement's variance plus one edge's per node between them. Node
+        # 0's scans alone miss by up to 0.3 degree where they see little (gen:warehouse:seed=3:
+        # 0.901 -> 0.785); the plain mean over the nodes keeps the mean heading the drift left
+        # (gen:corridor:seed=1: 0.842 -> 0.795)
+        k = np.arange(len(g))[ok]
+        w = 1.0 / (ac.std ** 2 + (self.cfg.graph.min_info_std ** 2) * k)
+        axes = float(np.angle((w * np.exp(4j * (g.poses[ok, 2] - z[ok]))).sum()) / 4)
+        priors = HeadingPriors(z + axes, ac.std, ac.gate)
+        res = np.abs(priors.residuals(g.poses[:, 2]))
+        self.axes_residual = float(np.percentile(res[np.isfinite(res)], 90))
+        if self.axes_residual < ac.trigger:
+            return
+        g.optimize(ac.iterations, robust=self.cfg.graph.robust_phi, headings=priors)
+        self.axes_applied = True
+        self._rebuild()
 
     def fitted_drift(self) -> float:
         """The odometry's heading drift (rad/s) over the run: the least-squares slope of the
@@ -1096,7 +1205,7 @@ class Mapper:
         held it already (an open warehouse) the first map stays."""
         if not self.cfg.loop_closure:
             return
-        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False,
+        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
                       heading_filter=HeadingFilterConfig(drift=self.fitted_drift()))
         other = Mapper(cfg, clock=self.clock)
         for stamp, odom, ranges, angles, range_min, _ in self._log:

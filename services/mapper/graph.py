@@ -70,6 +70,28 @@ class GraphConfig:
     robust_phi: float = 1.0           # dynamic covariance scaling of the loop edges (0: off)
 
 
+@dataclass(frozen=True)
+class HeadingPriors:
+    """Absolute heading measurements of the nodes, each known modulo ``period`` (a rectilinear
+    site's walls give the heading modulo 90 degrees: core.axis_rotation), NaN where a node has
+    none; each with the std ``std``, and one further than ``gate`` from its node's heading (at the
+    current iteration) left out as an outlier."""
+
+    z: np.ndarray
+    std: float
+    gate: float
+    period: float = math.pi / 2
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        h = self.period / 2
+        return np.remainder(np.asarray(theta) - self.z + h, self.period) - h
+
+    def weights_errors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        e = self.residuals(theta)
+        ok = np.isfinite(e) & (np.abs(np.nan_to_num(e, nan=np.inf)) < self.gate)
+        return np.where(ok, 1.0 / self.std ** 2, 0.0), np.where(ok, e, 0.0)
+
+
 def _rot(th: np.ndarray) -> np.ndarray:
     c, s = np.cos(th), np.sin(th)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
@@ -157,10 +179,11 @@ class PoseGraph:
         w[loop] = s[loop] ** 2
         return w
 
-    def optimize(self, iterations: int = 10, tol: float = 1e-6, robust: float = 0.0) -> float:
+    def optimize(self, iterations: int = 10, tol: float = 1e-6, robust: float = 0.0,
+                 headings: HeadingPriors | None = None) -> float:
         """Gauss-Newton from the current poses, node 0 fixed (``robust`` > 0: the loop edges
-        weighed by dynamic covariance scaling with phi = robust, anew each iteration). Returns the
-        largest move of a node (m)."""
+        weighed by dynamic covariance scaling with phi = robust, anew each iteration; ``headings``:
+        unary heading factors on the nodes as well). Returns the largest move of a node (m)."""
         n = len(self.poses)
         if n < 2 or not self.ii:
             return 0.0
@@ -204,6 +227,11 @@ class PoseGraph:
             g = np.zeros(3 * n)
             np.add.at(g, (3 * i[:, None] + r3).ravel(), np.einsum("mab,mb->ma", AtO, e).ravel())
             np.add.at(g, (3 * j[:, None] + r3).ravel(), np.einsum("mab,mb->ma", BtO, e).ravel())
+            if headings is not None:
+                # a unary factor e_k = theta_k - z_k (modulo the period) has Jacobian 1 on theta_k
+                hw, he = headings.weights_errors(X[:, 2])
+                H = H + sparse.diags(np.repeat(hw, 3) * np.tile([0.0, 0.0, 1.0], n)).tocsr()
+                g[2::3] += hw * he
             # node 0 held fixed: solve for the others only
             dx = np.zeros(3 * n)
             dx[3:] = spsolve(H[3:, 3:].tocsc(), -g[3:])

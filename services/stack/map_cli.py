@@ -94,6 +94,8 @@ def register(app: typer.Typer) -> None:
             "surface_margin_mm": round(1000 * res.surface_margin, 2) if res.surface_margin is not None else None,
             "second_pass_kept": res.second_pass_kept,
             "consistency": [round(c, 5) for c in res.consistency] if res.consistency else None,
+            "axes_residual_deg": round(math.degrees(res.axes_residual), 3) if res.axes_residual is not None else None,
+            "axes_applied": res.axes_applied,
             "pose_graph_nodes": res.nodes, "loop_edges": res.loop_edges,
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),

@@ -80,6 +80,8 @@ class ExploreResult:
     surface_margin: float | None = None  # m: the final map's surface margin, fitted to its faces (LogOddsGrid.fitted_margin)
     second_pass_kept: bool = False  # the final map is the second pass's (Mapper._second_pass: the heading filter's)
     consistency: tuple[float, float] | None = None  # (first pass, second pass): how well each map explains its scans
+    axes_residual: float | None = None  # rad: p90 of |node heading - the site's axes' measurement| (Mapper._site_axes)
+    axes_applied: bool = False  # ... over its trigger: the graph optimised with the axes as heading factors
     nodes: int = 0                  # the pose graph's key scans
     loop_edges: int = 0
 
@@ -247,6 +249,7 @@ class Explorer:
         self.mapper.finalize()
         res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
         res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
+        res.axes_residual, res.axes_applied = self.mapper.axes_residual, self.mapper.axes_applied
         grid = self.mapper.grid
         if grid is not None and grid.margin is not None:
             res.surface_margin, grid.margin = grid.margin, None

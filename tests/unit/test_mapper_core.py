@@ -16,6 +16,8 @@ from services.mapper.core import (
     Mapper,
     MapperConfig,
     ScanMatcher,
+    SiteAxesConfig,
+    axis_rotation,
     compose,
     face_offsets,
     inverse,
@@ -379,3 +381,73 @@ def test_face_offsets_measure_across_the_face_and_keep_only_axis_aligned_faces()
                              np.array([1.0, 0.0, 1.0]), np.array([0.0, -1.0, 1.0]), 0.05)
     np.testing.assert_allclose(off[:2], [0.015, 0.005], atol=1e-12)
     assert axis.tolist() == [True, True, False]
+
+
+@pytest.mark.parametrize("heading", [0.3, -1.2, 2.0])
+def test_axis_rotation_gives_the_heading_modulo_90_degrees(heading: float) -> None:
+    """In the rectilinear room, a scan from heading theta lines up with the axes when rotated by
+    theta (modulo 90 degrees), found from a guess 1.5 degrees off: exact ranges to 0.05 degrees;
+    under the sim's 1 cm range noise unbiased (over 20 scans) and spread by under 0.1 degrees (a
+    2 m wall's 60 returns pin their line to ~0.1 degree)."""
+    pose = (0.2, -0.3, heading)
+
+    def err(r: np.ndarray) -> float:
+        got = axis_rotation(r, ANGLES, heading + math.radians(1.5))
+        assert got is not None
+        return math.degrees((got - heading + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+
+    assert abs(err(cast(pose))) < 0.05
+    rng = np.random.default_rng(3)
+    noisy = np.array([err(cast(pose) + rng.normal(0.0, 0.01, len(ANGLES))) for _ in range(20)])
+    assert abs(noisy.mean()) < 0.04 and noisy.std() < 0.1, (noisy.mean(), noisy.std())
+
+
+def test_axis_rotation_finds_no_axes_in_a_round_room() -> None:
+    """A round room has no axes: every rotation projects its returns alike, and there is no peak."""
+    rng = np.random.default_rng(4)
+    assert axis_rotation(3.0 + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES, 0.4) is None
+    assert axis_rotation(np.full(len(ANGLES), np.inf), ANGLES, 0.0) is None  # no returns
+
+
+def _room_drive(mp: Mapper, steps: int = 320) -> None:
+    """Laps of the room (exact odometry, 1 cm range noise): straight runs with slow turns."""
+    rng = np.random.default_rng(5)
+    pose = (-1.8, -1.6, 0.0)
+    for k in range(steps):
+        pose = compose(pose, (0.02, 0.0, 0.012 if k % 130 < 100 else 0.06))
+        mp.update(k * 0.1, pose, cast(pose) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+
+
+def test_site_axes_take_a_heading_drift_out_of_the_graph() -> None:
+    """The room mapped; then its nodes' headings bent by a slow wander (up to 0.6 degrees, one
+    sine over the run, as a maze's unmapped corridors bend them one way and then the other):
+    finalize's site-axes step sees the graph disagree with the scans' own headings, optimises with
+    them as heading factors, and brings the nodes back toward where the exact drive had them: the
+    p90 of their error under 2/5 of the bend's, their mean under 0.12 degrees (what is left is
+    mostly the axes' direction, measured from node 0's scans: ~0.1 degree per scan in this room)."""
+    mp = Mapper(MapperConfig(site_axes=None))
+    _room_drive(mp)
+    g = mp.graph
+    n = len(g)
+    assert n >= SiteAxesConfig().min_nodes + 5
+    exact = g.poses.copy()
+    g.poses[:, 2] += np.radians(0.6) * np.sin(2 * np.pi * np.arange(n) / n)
+    cfg = SiteAxesConfig()
+    mp._site_axes(cfg)
+    assert mp.axes_residual is not None and mp.axes_residual > cfg.trigger
+    assert mp.axes_applied
+    err = np.degrees(np.abs(np.remainder(g.poses[:, 2] - exact[:, 2] + np.pi, 2 * np.pi) - np.pi))
+    bend = np.degrees(np.abs(np.radians(0.6) * np.sin(2 * np.pi * np.arange(n) / n)))
+    assert np.percentile(err, 90) < np.percentile(bend, 90) / 2.5, (np.percentile(err, 90), np.percentile(bend, 90))
+    assert err.mean() < 0.12, err.mean()
+
+
+def test_site_axes_leave_an_agreeing_graph_alone() -> None:
+    """The same drive without the bend: the graph already agrees with the axes (residual under
+    the trigger), and nothing is optimised."""
+    mp = Mapper(MapperConfig(site_axes=None))
+    _room_drive(mp)
+    before = mp.graph.poses.copy()
+    mp._site_axes(SiteAxesConfig())
+    assert mp.axes_residual is not None and mp.axes_residual < SiteAxesConfig().trigger
+    assert not mp.axes_applied and np.array_equal(mp.graph.poses, before)

@@ -6,8 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from services.mapper.graph import PoseGraph, apply, information, relative
+from services.mapper.graph import HeadingPriors, PoseGraph, apply, information, relative
 
 
 def test_relative_and_apply_are_inverse_on_a_hand_computed_case() -> None:
@@ -99,6 +100,49 @@ def test_nodes_outside_every_loop_do_not_move() -> None:
     moved = g.optimize()
     assert np.allclose(g.poses[:6], before[:6], atol=1e-9)
     assert moved > 0.01  # the loop's nodes took the correction
+
+
+def _drifting_chain(n: int = 12, drift: float = math.radians(0.2)) -> PoseGraph:
+    """n nodes 0.3 m apart, each sequential edge claiming a turn of ``drift`` that never
+    happened (a heading drift the matches followed), heading std 0.2 degrees per edge."""
+    g = PoseGraph()
+    pose = (0.0, 0.0, 0.0)
+    for _ in range(n):
+        g.add_node(pose)
+        pose = apply(pose, (0.3, 0.0, drift))
+    info = np.diag([1e4, 1e4, 1.0 / math.radians(0.2) ** 2])
+    for k in range(1, n):
+        g.add_edge(k - 1, k, (0.3, 0.0, drift), info)
+    return g
+
+
+def test_heading_priors_take_a_drift_out_modulo_their_period() -> None:
+    """Heading factors at the truth (0) pull a chain that drifted by 0.2 degrees per node back:
+    the last node, 2.2 degrees off, ends within a few tenths of a degree; a measurement given as 90
+    degrees (the period) counts the same, and one 5 degrees off is gated out."""
+    n = 12
+    z = np.zeros(n)
+    z[3] = math.pi / 2  # the same heading, modulo 90 degrees
+    z[7] = math.radians(5.0)  # an outlier (a box at a skew)
+    priors = HeadingPriors(z, std=math.radians(0.1), gate=math.radians(3.0))
+    g = _drifting_chain(n)
+    before = abs(g.poses[-1, 2])
+    g.optimize(10, headings=priors)
+    assert before == pytest.approx(math.radians(2.2))
+    assert abs(g.poses[-1, 2]) < math.radians(0.4), math.degrees(g.poses[-1, 2])
+    assert np.abs(g.poses[1:, 2]).max() < math.radians(0.5)
+    # hand-computed: a residual is theta - z wrapped into [-45, 45) degrees
+    r = HeadingPriors(np.array([0.0, math.pi / 2, np.nan]), 1.0, 1.0).residuals(np.radians([89.0, 1.0, 0.0]))
+    assert np.allclose(np.degrees(r[:2]), [-1.0, 1.0]) and np.isnan(r[2])
+    w, e = priors.weights_errors(np.zeros(n))
+    assert w[7] == 0.0 and e[7] == 0.0 and w[3] > 0 and abs(e[3]) < 1e-12
+
+
+def test_without_heading_priors_the_drifting_chain_stays() -> None:
+    g = _drifting_chain()
+    before = g.poses.copy()
+    g.optimize(10)
+    assert np.allclose(g.poses, before, atol=1e-9)
 
 
 def test_information_floors_the_std() -> None:
