@@ -28,10 +28,11 @@ def register(app: typer.Typer) -> None:
         opts = zenoh.options()
         keys = zenoh.keys()
         zenoh.setup_logging()
-        from services.mapper.core import MapperConfig
-        from services.mapper.node import MapperNode, MapperNodeConfig
+        from dataclasses import replace
 
-        cfg = MapperNodeConfig(map_period=map_period, mapper=MapperConfig(resolution=resolution))
+        from services.mapper.node import NODE_MAPPER, MapperNode, MapperNodeConfig
+
+        cfg = MapperNodeConfig(map_period=map_period, mapper=replace(NODE_MAPPER, resolution=resolution))
         try:
             node = MapperNode(opts, keys, cfg)
         except Exception as e:  # zenoh could not open (port in use, bad config)

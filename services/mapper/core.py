@@ -992,6 +992,10 @@ class Mapper:
                 if k % gc.loop_every == 0 and self._loop_edge(k, est) and gc.online:
                     self._optimize_if_needed()
         k = len(g) - 1
+        if gc.scans_per_node and len(self._node_scans[k]) >= gc.scans_per_node:
+            # a robot standing still makes no new node, and its scans would pile up on this one
+            # for as long as it stands (the long-running mapper node keeps a few per node)
+            return
         self._scans.append((k, relative(tuple(g.poses[k]), est), np.asarray(ranges, np.float64),
                             np.asarray(angles), range_min))
         self._node_scans[k].append(len(self._scans) - 1)

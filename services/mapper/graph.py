@@ -53,6 +53,7 @@ class GraphConfig:
     loop_candidates: int = 5          # the nearest old nodes tried, the first one in sight taken
     loop_submap: int = 3              # the candidate node and this many on each side make its submap
     loop_every: int = 1               # nodes between loop searches
+    scans_per_node: int = 0           # scans kept against each node for its submap and for drawing the map again (0: every one, as agv map keeps them)
     loop_min_score: float = 0.55      # the loop match's mean field value
     loop_max_std: float = 0.01        # m: the loop match's position std (its weakest direction) must be under this
     loop_info_scale: float = 1.0      # a loop match's information is worth this share of the ICP's (its score is flat to ~1-2 cm, 0.5 degree)

@@ -29,13 +29,18 @@ from common.messages import LaserScan, OccupancyGrid, Odometry, PoseEstimate
 from common.node import Node
 from common.transport import QoS, ZenohOptions
 from services.mapper.core import Estimate, Mapper, MapperConfig
+from services.mapper.graph import GraphConfig
+
+# a long-running node keeps a few scans per pose-graph node (their submaps for loop matches), not
+# every scan: a robot parked for an hour would otherwise keep 36,000 of them
+NODE_MAPPER = MapperConfig(graph=GraphConfig(scans_per_node=4))
 
 
 @dataclass(frozen=True)
 class MapperNodeConfig:
     map_period: float = 1.0   # s (wall) between map publications
     odom_wait: float = 0.05   # s to wait for the odometry matching a scan
-    mapper: MapperConfig = MapperConfig()
+    mapper: MapperConfig = NODE_MAPPER
 
 
 def pose_message(est: Estimate) -> PoseEstimate:

@@ -207,6 +207,30 @@ def test_every_scan_is_kept_against_a_node_and_redrawing_at_the_same_poses_gives
     assert np.allclose(mp.grid.L[dr:dr + h, dc:dc + w], before[0], atol=1e-5)
 
 
+def test_a_parked_robot_keeps_only_a_few_scans_per_node_in_the_mapper_node() -> None:
+    """A robot standing still makes no new pose-graph node: with ``scans_per_node`` (the mapper
+    node's default) its scans stop piling up on the last node, while agv map's mapper (0) keeps
+    every one for drawing the map again; the map itself takes every scan either way."""
+    from dataclasses import replace
+
+    from services.mapper.graph import GraphConfig
+    from services.mapper.node import MapperNodeConfig
+
+    node_cfg = MapperNodeConfig().mapper
+    assert node_cfg.graph.scans_per_node == 4
+    rng = np.random.default_rng(1)
+    pose = (0.5, -1.0, 0.3)
+    kept = {}
+    for cap in (0, 4):
+        mp = Mapper(replace(MapperConfig(), graph=GraphConfig(scans_per_node=cap)))
+        for k in range(120):
+            mp.update(k * 0.1, pose, cast(pose) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+        assert len(mp.graph) == 1 and mp.grid is not None and mp.grid.updates == 120
+        kept[cap] = len(mp._scans)
+        assert mp._node_scans[0] == list(range(kept[cap]))
+    assert kept == {0: 120, 4: 4}
+
+
 def test_a_loop_match_against_old_scans_recovers_a_known_offset() -> None:
     """After one lap, the current scan matched against the first lap's scans alone: a pose put
     5 cm / 0.4 degree off comes back within 1 cm, and the edge measures the true relative pose; a
