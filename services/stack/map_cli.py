@@ -107,10 +107,11 @@ def register(app: typer.Typer) -> None:
         if json_out:
             json_out.write_text(json.dumps(figures, indent=2) + "\n")
         table = Table(title=f"agv map {world}")
-        for col in ("IoU (occupied)", "explored", "robot time", "wall time", "pose err p95", "outcome"):
+        for col in ("IoU (occupied)", "explored", "robot time", "wall time", "pose err p95", "final map", "outcome"):
             table.add_column(col, justify="right")
+        steps = "+".join(s for s, on in (("second pass", res.second_pass_kept), ("site's axes", res.axes_applied)) if on)
         table.add_row(f"{res.scores.iou:.3f}", f"{100 * res.scores.explored:.1f} %", f"{res.sim_time:.0f} s",
-                      f"{res.wall_time:.0f} s", f"{figures['pose_error_p95_m']:.3f} m", res.outcome)
+                      f"{res.wall_time:.0f} s", f"{figures['pose_error_p95_m']:.3f} m", steps or "first pass", res.outcome)
         Console().print(table)
         Console().print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
         if res.outcome == "collision":
