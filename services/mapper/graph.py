@@ -89,7 +89,7 @@ class HeadingPriors:
 
     def weights_errors(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         e = self.residuals(theta)
-        ok = np.isfinite(e) & (np.abs(np.nan_to_num(e, nan=np.inf)) < self.gate)
+        ok = np.abs(e) < self.gate  # False where a node has no measurement (NaN)
         return np.where(ok, 1.0 / self.std ** 2, 0.0), np.where(ok, e, 0.0)
 
 
@@ -231,7 +231,9 @@ class PoseGraph:
             if headings is not None:
                 # a unary factor e_k = theta_k - z_k (modulo the period) has Jacobian 1 on theta_k
                 hw, he = headings.weights_errors(X[:, 2])
-                H = H + sparse.diags(np.repeat(hw, 3) * np.tile([0.0, 0.0, 1.0], n)).tocsr()
+                d = np.zeros(3 * n)
+                d[2::3] = hw
+                H = H + sparse.diags(d).tocsr()
                 g[2::3] += hw * he
             # node 0 held fixed: solve for the others only
             dx = np.zeros(3 * n)
