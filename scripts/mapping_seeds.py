@@ -88,7 +88,7 @@ def show(rows: list[dict], out: Path) -> None:
         t.add_row(" ".join([r["world"], *r["flags"]]), str(len(r["runs"])), f"{r['iou_mean']:.3f}",
                   f"{r['iou_min']:.3f}-{r['iou_max']:.3f}", f"{r['at_target']} of {len(r['runs'])}",
                   f"{100 * r['explored_min']:.1f} %", nd)
-    Console(width=None if sys.stdout.isatty() else 160).print(t)
+    Console(width=None if sys.stdout.isatty() else 160, emoji=False).print(t)
 
 
 def plot(rows: list[dict], path: Path) -> None:

@@ -347,7 +347,7 @@ def goal(
         print(f"warning: {missing}; the goal waits for them (agv up starts the whole stack)", file=sys.stderr)
     time.sleep(0.2)
     pub.put(m.Goal(0.0, goal_id, float(x), float(y)))
-    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
+    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False)
     print(f"goal {goal_id} sent: ({x:.2f}, {y:.2f})", file=sys.stderr)
     code = 0
     if wait:
@@ -409,7 +409,7 @@ def _run_eval(runner, scen, limit: int, label: str):
     eps = scen.episodes[:limit] if limit > 0 else scen.episodes
     results = []
     counts = {"reached": 0, "collision": 0, "timeout": 0, "no_path": 0, "lost": 0}
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+    with Progress(TextColumn("{task.description}", style="bold", markup=False), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[stats]}"), transient=False) as prog:
         task = prog.add_task(label, total=len(eps), stats="")
         for ep in eps:
@@ -479,7 +479,7 @@ def eval_cmd(
            "time_limit": scen.time_limit, "summary": summary, "episodes": [r.to_json() for r in results]}
     path = _out_path(out, "eval")
     path.write_text(json.dumps(doc, indent=1) + "\n")
-    Console(stderr=True, width=None if sys.stderr.isatty() else 120).print(_summary_table(f"{scen.world}: {planner} + {controller}", summary))
+    Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False).print(_summary_table(f"{scen.world}: {planner} + {controller}", summary))
     print(f"results written to {path}", file=sys.stderr)
 
 
@@ -570,7 +570,7 @@ def demo(
     _check_world(world)
     folder = Path(out) if out else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     folder.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120)
+    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False)
     if goals_opt:
         try:
             goals = [tuple(float(v) for v in g.split(",")) for g in goals_opt.split(";") if g.strip()]

@@ -63,10 +63,10 @@ def register(app: typer.Typer) -> None:
 
         cfg = ExploreConfig(max_time=max_minutes * 60.0, seed=seed, velocity_error=ve, heading_drift=drift,
                             lidar_noise=not no_lidar_noise, controller=controller, movers=not no_movers)
-        err = Console(stderr=True)
+        err = Console(stderr=True, emoji=False)  # a world name such as gen:office:... is not an emoji code
         explorer = Explorer(world, cfg)
         try:
-            with Progress(TextColumn("[bold]mapping {task.fields[world]}"), BarColumn(),
+            with Progress(TextColumn("mapping {task.fields[world]}", style="bold", markup=False), BarColumn(),
                           TextColumn("{task.percentage:>5.1f} % explored ({task.fields[area]:.1f} of "
                                      "{task.fields[reach]:.1f} m2), robot {task.fields[t]:.0f} s"),
                           TimeElapsedColumn(), console=err, transient=False) as bar:
@@ -112,8 +112,8 @@ def register(app: typer.Typer) -> None:
         steps = "+".join(s for s, on in (("second pass", res.second_pass_kept), ("site's axes", res.axes_applied)) if on)
         table.add_row(f"{res.scores.iou:.3f}", f"{100 * res.scores.explored:.1f} %", f"{res.sim_time:.0f} s",
                       f"{res.wall_time:.0f} s", f"{figures['pose_error_p95_m']:.3f} m", steps or "first pass", res.outcome)
-        Console().print(table)
-        Console().print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
+        Console(emoji=False).print(table)
+        Console(emoji=False).print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
         if res.outcome == "collision":
             raise typer.Exit(1)
 

@@ -86,3 +86,12 @@ def test_agv_map_bad_arguments_are_one_line(tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith("pybullet build")]
         assert len(lines) == 1 and lines[0].startswith("error:"), (args, r.stderr)
     assert not list(tmp_path.glob("*.yaml"))
+
+
+def test_agv_map_prints_a_generated_worlds_name_as_written(tmp_path):
+    # rich reads ":office:" as an emoji code; the table must name the world the user typed
+    world = "gen:office:seed=5:movers=0"
+    run = subprocess.run(AGV + ["map", "--world", world, "--out", str(tmp_path / "o.yaml"), "--max-minutes", "0.05"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert f"agv map {world}" in run.stdout and "\U0001f3e2" not in run.stdout + run.stderr
