@@ -141,6 +141,14 @@ def _one_line():
         sys.exit(e.exit_code)
 
 
+def stderr_console():
+    """rich's Console on stderr, 120 columns wide when it is not a terminal, with emoji codes off
+    (a world name such as gen:office:seed=5 is not one)."""
+    from rich.console import Console
+
+    return Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False)
+
+
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print one line to stderr and exit (2: bad arguments or input files)."""
     print(f"error: {message}", file=sys.stderr)

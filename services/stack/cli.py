@@ -15,7 +15,7 @@ from typing import Annotated
 import typer
 
 from common.node import setup_logging
-from services.cliutil import ZenohArgs, fail, odom_noise_option, zenoh_block
+from services.cliutil import ZenohArgs, fail, odom_noise_option, stderr_console, zenoh_block
 from services.local_controller.core import CONTROLLERS
 
 CONTROLLER_CHOICES = tuple(CONTROLLERS)  # the controller registry's names
@@ -311,7 +311,6 @@ def goal(
 ) -> None:
     """Send a Goal; with --wait, show a live progress line and exit 0 reached, 1 failed."""
     setup_logging("WARNING")
-    from rich.console import Console
 
     from common import messages as m
     from common.bounds import BoundsError, check_goal, default_area
@@ -347,7 +346,7 @@ def goal(
         print(f"warning: {missing}; the goal waits for them (agv up starts the whole stack)", file=sys.stderr)
     time.sleep(0.2)
     pub.put(m.Goal(0.0, goal_id, float(x), float(y)))
-    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False)
+    console = stderr_console()
     print(f"goal {goal_id} sent: ({x:.2f}, {y:.2f})", file=sys.stderr)
     code = 0
     if wait:
@@ -450,8 +449,6 @@ def eval_cmd(
     """Evaluate planner x controller on a scenario set; prints a summary table, writes the JSON."""
     import json
 
-    from rich.console import Console
-
     from services.stack.metrics import ScenarioError, load_scenarios, summarize
     from services.stack.scenarios import resolve_scenarios
 
@@ -479,7 +476,7 @@ def eval_cmd(
            "time_limit": scen.time_limit, "summary": summary, "episodes": [r.to_json() for r in results]}
     path = _out_path(out, "eval")
     path.write_text(json.dumps(doc, indent=1) + "\n")
-    Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False).print(_summary_table(f"{scen.world}: {planner} + {controller}", summary))
+    stderr_console().print(_summary_table(f"{scen.world}: {planner} + {controller}", summary))
     print(f"results written to {path}", file=sys.stderr)
 
 
@@ -559,7 +556,6 @@ def demo(
     from datetime import datetime
     from pathlib import Path
 
-    from rich.console import Console
     from rich.table import Table
 
     from services.stack.plot import plot_trajectories
@@ -570,7 +566,7 @@ def demo(
     _check_world(world)
     folder = Path(out) if out else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
     folder.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True, width=None if sys.stderr.isatty() else 120, emoji=False)
+    console = stderr_console()
     if goals_opt:
         try:
             goals = [tuple(float(v) for v in g.split(",")) for g in goals_opt.split(";") if g.strip()]

@@ -112,8 +112,9 @@ def register(app: typer.Typer) -> None:
         steps = "+".join(s for s, on in (("second pass", res.second_pass_kept), ("site's axes", res.axes_applied)) if on)
         table.add_row(f"{res.scores.iou:.3f}", f"{100 * res.scores.explored:.1f} %", f"{res.sim_time:.0f} s",
                       f"{res.wall_time:.0f} s", f"{figures['pose_error_p95_m']:.3f} m", steps or "first pass", res.outcome)
-        Console(emoji=False).print(table)
-        Console(emoji=False).print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
+        console = Console(emoji=False)
+        console.print(table)
+        console.print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
         if res.outcome == "collision":
             raise typer.Exit(1)
 
