@@ -104,6 +104,10 @@ class SiteAxesConfig:
     std: float = math.radians(0.5)      # a measurement's weight (weak: the chain keeps the node-to-node detail, the axes the long run)
     gate: float = math.radians(1.0)     # a measurement further than this from its node is an outlier (a skewed box)
     iterations: int = 10
+    # once the axes have corrected the headings, every scan is matched again with its heading held
+    # to its corrected one within this std (about the axes' own error per scan); 0: not done
+    # (Mapper._remap_at_headings)
+    remap_theta: float = math.radians(0.05)
 
 
 @dataclass(frozen=True)
@@ -881,6 +885,7 @@ class Mapper:
         self.consistency_scores: tuple[float, float] | None = None  # (first, second pass)
         self.axes_residual: float | None = None  # rad: the p90 of |node heading - site-axes measurement| (finalize)
         self.axes_applied = False  # finalize optimised the graph with the site's axes
+        self.headings_remapped = False  # ... and then mapped every scan again at the corrected headings
 
     def reset(self) -> None:
         self.__post_init__()
@@ -1134,6 +1139,8 @@ class Mapper:
             self._second_pass()
         if self.cfg.site_axes is not None and self.cfg.loop_closure and self.match_scans:
             self._site_axes(self.cfg.site_axes)
+            if self.axes_applied and self.cfg.site_axes.remap_theta > 0:
+                self._remap_at_headings(self.cfg.site_axes.remap_theta)
         if self.cfg.fit_surface_margin and self.grid is not None:
             # over the whole site's faces: where they lie against the lattice (lattice_margin). The
             # live map keeps the fixed margin, so the exploration does not change with the fit
@@ -1218,9 +1225,49 @@ class Mapper:
         first, second = self.consistency(), other.consistency()
         self.consistency_scores = (first, second)
         if second > first:
-            log, scores = self._log, self.consistency_scores
-            self.__dict__.update({k: v for k, v in other.__dict__.items() if k != "cfg"})
-            self._log, self.consistency_scores, self.second_pass_kept = log, scores, True
+            self._adopt(other)
+            self.second_pass_kept = True
+
+    def _adopt(self, other: Mapper) -> None:
+        """Take another pass's graph, scans and map as this one's (keeping this run's log, its
+        config and what finalize recorded so far)."""
+        keep = {k: self.__dict__[k] for k in ("_log", "consistency_scores", "second_pass_kept",
+                                              "axes_residual", "axes_applied", "headings_remapped")}
+        self.__dict__.update({k: v for k, v in other.__dict__.items() if k != "cfg"})
+        self.__dict__.update(keep)
+
+    def _remap_at_headings(self, theta_std: float) -> None:
+        """Every scan matched again, its heading held to the graph's corrected one.
+
+        Along an unmapped corridor the live match keeps the robot in line with the walls it has
+        just drawn at its own drifting heading, so an error of the heading turns into a sideways
+        drift of the position (maze, seed 2: 2 mm a node, 35 mm over a corridor), which the
+        sequential edges keep after the site's axes have put the headings right. So the log is
+        mapped once more by a fresh mapper whose prediction is the odometry's own increments
+        turned by each scan's corrected heading, with that heading as the match's prior (std
+        ``theta_std``), and its map is the final one."""
+        if not self._log or len(self._log) != len(self._scans):
+            return  # a long-running node keeps a few scans per node, not the whole log
+        X = self.graph.poses
+        heads = [float(X[k, 2] + rel[2]) for k, rel, *_ in self._scans]
+        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
+                      heading_filter=None, prior_theta=theta_std)
+        other = Mapper(cfg, clock=self.clock)
+        pred: tuple[float, float, float] | None = None
+        last_odom = self._log[0][1]
+        for (stamp, odom, ranges, angles, range_min, _), th in zip(self._log, heads):
+            if pred is None:
+                pred = (float(odom[0]), float(odom[1]), th)
+            else:
+                # the odometry's increment (good to a mm between scans), turned by the corrected heading
+                dx, dy, _ = relative(tuple(last_odom), tuple(odom))
+                c, s = math.cos(pred[2]), math.sin(pred[2])
+                pred = (pred[0] + c * dx - s * dy, pred[1] + s * dx + c * dy, th)
+            other.update(stamp, pred, ranges, angles, range_min)
+            last_odom = odom
+        other.finalize()
+        self._adopt(other)
+        self.headings_remapped = True
 
 
 class HeadingFilter:

@@ -82,6 +82,7 @@ class ExploreResult:
     consistency: tuple[float, float] | None = None  # (first pass, second pass): how well each map explains its scans
     axes_residual: float | None = None  # rad: p90 of |node heading - the site's axes' measurement| (Mapper._site_axes)
     axes_applied: bool = False  # ... over its trigger: the graph optimised with the axes as heading factors
+    headings_remapped: bool = False  # ... and every scan matched again at its corrected heading (Mapper._remap_at_headings)
     nodes: int = 0                  # the pose graph's key scans
     loop_edges: int = 0
 
@@ -250,6 +251,7 @@ class Explorer:
         res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
         res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
         res.axes_residual, res.axes_applied = self.mapper.axes_residual, self.mapper.axes_applied
+        res.headings_remapped = self.mapper.headings_remapped
         grid = self.mapper.grid
         if grid is not None and grid.margin is not None:
             res.surface_margin, grid.margin = grid.margin, None

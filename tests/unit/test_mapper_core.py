@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -409,13 +410,23 @@ def test_axis_rotation_finds_no_axes_in_a_round_room() -> None:
     assert axis_rotation(np.full(len(ANGLES), np.inf), ANGLES, 0.0) is None  # no returns
 
 
-def _room_drive(mp: Mapper, steps: int = 320) -> None:
-    """Laps of the room (exact odometry, 1 cm range noise): straight runs with slow turns."""
+def _room_drive(mp: Mapper, steps: int = 320) -> np.ndarray:
+    """Laps of the room (exact odometry, 1 cm range noise): straight runs with slow turns. Returns
+    the true poses."""
     rng = np.random.default_rng(5)
     pose = (-1.8, -1.6, 0.0)
+    poses = []
     for k in range(steps):
         pose = compose(pose, (0.02, 0.0, 0.012 if k % 130 < 100 else 0.06))
         mp.update(k * 0.1, pose, cast(pose) + rng.normal(0.0, 0.01, len(ANGLES)), ANGLES)
+        poses.append(pose)
+    return np.array(poses)
+
+
+def _scan_poses(mp: Mapper) -> np.ndarray:
+    from services.mapper.graph import apply
+
+    return np.array([apply(tuple(mp.graph.poses[k]), rel) for k, rel, *_ in mp._scans])
 
 
 def test_site_axes_take_a_heading_drift_out_of_the_graph() -> None:
@@ -451,3 +462,39 @@ def test_site_axes_leave_an_agreeing_graph_alone() -> None:
     mp._site_axes(SiteAxesConfig())
     assert mp.axes_residual is not None and mp.axes_residual < SiteAxesConfig().trigger
     assert not mp.axes_applied and np.array_equal(mp.graph.poses, before)
+
+
+def test_remapping_at_the_corrected_headings_draws_the_positions_again() -> None:
+    """The room mapped with its log kept; then the graph's positions bent sideways by up to 4 cm,
+    its headings left right (what the site's axes step leaves where the live match carried a
+    heading error into the position along a corridor). Mapping the log again at those headings
+    (the odometry's increments turned by each corrected heading, the heading held within 0.05
+    degree) puts every scan back within the matcher's own few mm of the true drive, and the map is
+    the new pass's."""
+    mp = Mapper(MapperConfig(site_axes=None, second_pass=True))
+    truth = _room_drive(mp)
+    g = mp.graph
+    n = len(g)
+    g.poses[:, 1] += 0.04 * np.sin(np.pi * np.arange(n) / n)
+    bent = np.hypot(*(_scan_poses(mp)[:, :2] - truth[:, :2]).T)
+    old_grid = mp.grid
+    mp._remap_at_headings(math.radians(0.05))
+    assert mp.headings_remapped and mp.grid is not old_grid
+    P = _scan_poses(mp)
+    err = np.hypot(*(P[:, :2] - truth[:, :2]).T)
+    assert np.percentile(bent, 95) > 0.03
+    # the live mapper's own error on this drive is 6.7 mm p95, 16 mm at worst
+    assert np.percentile(err, 95) < 0.008 and err.max() < 0.02, (np.percentile(err, 95), err.max())
+    # the headings stay the graph's (the mapper's own: 0.19 degree p95 against the truth here)
+    th = np.degrees(np.abs(np.remainder(P[:, 2] - truth[:, 2] + np.pi, 2 * np.pi) - np.pi))
+    assert np.percentile(th, 95) < 0.25 and th.max() < 0.4, (np.percentile(th, 95), th.max())
+
+
+def test_remapping_needs_the_whole_log() -> None:
+    """The long-running mapper node keeps a few scans per node and no log: nothing is remapped."""
+    mp = Mapper(MapperConfig(site_axes=None, second_pass=True,
+                             graph=replace(MapperConfig().graph, scans_per_node=2)))
+    _room_drive(mp, steps=200)
+    before = mp.graph.poses.copy()
+    mp._remap_at_headings(math.radians(0.05))
+    assert not mp.headings_remapped and np.array_equal(mp.graph.poses, before)
