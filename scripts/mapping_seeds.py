@@ -38,6 +38,12 @@ WORLDS = {
 # seeds 1 and 2 of each generated family (static): worlds nothing was tuned on; --worlds picks them
 EXTRA = {f"gen_{fam}{n}": (f"gen:{fam}:seed={n}:movers=0", []) for fam in ("warehouse", "office", "clutter", "corridor")
          for n in (1, 2)}
+# held out (first run in session 14, after the remap was chosen on the worlds above): for checking a
+# change on worlds it was not chosen on
+HELDOUT = {f"gen_{fam}{n}": (f"gen:{fam}:seed={n}:movers=0", [])
+           for fam, seeds in (("corridor", (3, 4, 5, 6)), ("warehouse", (4, 5)), ("office", (3, 4)), ("clutter", (4, 5)))
+           for n in seeds}
+EXTRA.update(HELDOUT)
 DEFAULT = list(WORLDS)
 WORLDS.update(EXTRA)
 TARGET = 0.90
@@ -63,14 +69,19 @@ def summarise(out: Path, names: list[str]) -> list[dict]:
             if not re.fullmatch(rf"{re.escape(name)}_s\d+\.json", js.name):
                 continue  # warehouse_s* also matches warehouse_static_s0.json
             d = json.loads(js.read_text())
+            # without the remap at the corrected headings (Mapper._remap_at_headings): the map it replaced
+            before = d.get("iou_before_remap")
             runs.append({"seed": d["seed"], "iou": d["iou"], "explored": d["explored"], "outcome": d["outcome"],
-                         "robot_s": d["robot_s"], "wall_s": d["wall_s"]})
+                         "robot_s": d["robot_s"], "wall_s": d["wall_s"],
+                         "remapped": before is not None, "iou_without_remap": d["iou"] if before is None else before})
         if not runs:
             continue
         runs.sort(key=lambda r: r["seed"])
         iou = [r["iou"] for r in runs]
         rows.append({"name": name, "world": WORLDS[name][0], "flags": WORLDS[name][1], "runs": runs,
                      "iou_mean": statistics.fmean(iou), "iou_min": min(iou), "iou_max": max(iou),
+                     "remapped": sum(r.get("remapped", False) for r in runs),
+                     "iou_without_remap_mean": statistics.fmean(r.get("iou_without_remap", r["iou"]) for r in runs),
                      "at_target": sum(v >= TARGET for v in iou), "explored_min": min(r["explored"] for r in runs),
                      "not_done": [r["seed"] for r in runs if r["outcome"] != "done"]})
     return rows
@@ -81,12 +92,14 @@ def show(rows: list[dict], out: Path) -> None:
     from rich.table import Table
 
     t = Table(title=f"agv map over seeds (odometry 2 % / 0.5 deg/s, lidar noise on): {out}")
-    for col in ("world", "seeds", "IoU mean", "range", f">= {TARGET}", "explored (least)", "not done (seed: outcome)"):
+    for col in ("world", "seeds", "IoU mean", "range", f">= {TARGET}", "remapped: runs, mean without",
+                "explored (least)", "not done (seed: outcome)"):
         t.add_column(col, justify="left" if col == "world" else "right")
     for r in rows:
         nd = ", ".join(f"{x['seed']}: {x['outcome']}" for x in r["runs"] if x["outcome"] != "done") or "-"
         t.add_row(" ".join([r["world"], *r["flags"]]), str(len(r["runs"])), f"{r['iou_mean']:.3f}",
                   f"{r['iou_min']:.3f}-{r['iou_max']:.3f}", f"{r['at_target']} of {len(r['runs'])}",
+                  f"{r['remapped']}, {r['iou_without_remap_mean']:.3f}" if r["remapped"] else "-",
                   f"{100 * r['explored_min']:.1f} %", nd)
     Console(width=None if sys.stdout.isatty() else 160, emoji=False).print(t)
 

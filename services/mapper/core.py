@@ -886,6 +886,7 @@ class Mapper:
         self.axes_residual: float | None = None  # rad: the p90 of |node heading - site-axes measurement| (finalize)
         self.axes_applied = False  # finalize optimised the graph with the site's axes
         self.headings_remapped = False  # ... and then mapped every scan again at the corrected headings
+        self.grid_before_remap: LogOddsGrid | None = None  # the map that remapping replaced (for its score)
 
     def reset(self) -> None:
         self.__post_init__()
@@ -1232,7 +1233,8 @@ class Mapper:
         """Take another pass's graph, scans and map as this one's (keeping this run's log, its
         config and what finalize recorded so far)."""
         keep = {k: self.__dict__[k] for k in ("_log", "consistency_scores", "second_pass_kept",
-                                              "axes_residual", "axes_applied", "headings_remapped")}
+                                              "axes_residual", "axes_applied", "headings_remapped",
+                                              "grid_before_remap")}
         self.__dict__.update({k: v for k, v in other.__dict__.items() if k != "cfg"})
         self.__dict__.update(keep)
 
@@ -1266,6 +1268,7 @@ class Mapper:
             other.update(stamp, pred, ranges, angles, range_min)
             last_odom = odom
         other.finalize()
+        self.grid_before_remap = self.grid
         self._adopt(other)
         self.headings_remapped = True
 

@@ -90,6 +90,7 @@ def register(app: typer.Typer) -> None:
             "collision_speed": round(res.collision_speed, 3), "shield_overrides": res.shielded, "iou": round(res.scores.iou, 4),
             "iou_all_cells": round(res.scores.iou_all, 4), "explored": round(res.scores.explored, 4),
             "iou_before_loop_closure": round(res.scores_before_loops.iou, 4) if res.scores_before_loops else None,
+            "iou_before_remap": round(res.scores_before_remap.iou, 4) if res.scores_before_remap else None,
             "iou_fixed_margin": round(res.scores_fixed_margin.iou, 4) if res.scores_fixed_margin else None,
             "surface_margin_mm": round(1000 * res.surface_margin, 2) if res.surface_margin is not None else None,
             "second_pass_kept": res.second_pass_kept,

@@ -76,6 +76,7 @@ class ExploreResult:
     update_ms: list[float] = field(default_factory=list)
     match_ms: list[float] = field(default_factory=list)
     scores_before_loops: MapScores | None = None  # the map before the final loop-closing optimisation
+    scores_before_remap: MapScores | None = None  # the map Mapper._remap_at_headings replaced (its own fitted margin)
     scores_fixed_margin: MapScores | None = None  # after it, with the live map's surface margin (not the fitted one)
     surface_margin: float | None = None  # m: the final map's surface margin, fitted to its faces (LogOddsGrid.fitted_margin)
     second_pass_kept: bool = False  # the final map is the second pass's (Mapper._second_pass: the heading filter's)
@@ -252,6 +253,11 @@ class Explorer:
         res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
         res.axes_residual, res.axes_applied = self.mapper.axes_residual, self.mapper.axes_applied
         res.headings_remapped = self.mapper.headings_remapped
+        before = self.mapper.grid_before_remap
+        if before is not None:
+            before.margin = before.fitted_margin()
+            st = self.core.world.start
+            res.scores_before_remap = score_map(before.to_grid(crop=False), self.truth, (st[0], st[1]))
         grid = self.mapper.grid
         if grid is not None and grid.margin is not None:
             res.surface_margin, grid.margin = grid.margin, None
