@@ -23,16 +23,18 @@ def _module():
     return mod
 
 
-def _write(folder: Path, name: str, seed: int, iou: float, outcome: str = "done", explored: float = 0.99) -> None:
+def _write(folder: Path, name: str, seed: int, iou: float, outcome: str = "done", explored: float = 0.99,
+           before_remap: float | None = None) -> None:
     (folder / f"{name}_s{seed}.json").write_text(json.dumps(
-        {"world": name, "seed": seed, "iou": iou, "explored": explored, "outcome": outcome, "robot_s": 100.0, "wall_s": 10.0}))
+        {"world": name, "seed": seed, "iou": iou, "explored": explored, "outcome": outcome, "robot_s": 100.0, "wall_s": 10.0,
+         "iou_before_remap": before_remap}))
 
 
 def test_summary_gives_mean_range_and_runs_at_target(tmp_path: Path) -> None:
     mod = _module()
     _write(tmp_path, "maze", 0, 0.918)
-    _write(tmp_path, "maze", 1, 0.784)
-    _write(tmp_path, "maze", 2, 0.696)
+    _write(tmp_path, "maze", 1, 0.784, before_remap=0.70)
+    _write(tmp_path, "maze", 2, 0.696, before_remap=0.80)
     _write(tmp_path, "arena", 2, 0.95, outcome="collision", explored=0.85)
     _write(tmp_path, "arena", 0, 0.97)
     _write(tmp_path, "warehouse_static", 0, 0.96)
@@ -41,6 +43,9 @@ def test_summary_gives_mean_range_and_runs_at_target(tmp_path: Path) -> None:
     arena, maze = rows
     assert maze["iou_mean"] == pytest.approx((0.918 + 0.784 + 0.696) / 3)
     assert (maze["iou_min"], maze["iou_max"], maze["at_target"]) == (0.696, 0.918, 1)
+    # two runs remapped: without the remap they would have been 0.70 and 0.80 (the first as it was)
+    assert maze["remapped"] == 2 and maze["iou_without_remap_mean"] == pytest.approx((0.918 + 0.70 + 0.80) / 3)
+    assert arena["remapped"] == 0
     assert [r["seed"] for r in arena["runs"]] == [0, 2]  # in seed order
     assert arena["not_done"] == [2] and arena["explored_min"] == 0.85 and arena["at_target"] == 2
     mod.plot(rows, tmp_path / "summary.png")
