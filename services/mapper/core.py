@@ -1132,8 +1132,10 @@ class Mapper:
 
     def finalize(self) -> None:
         """The end of a mapping run: one optimisation over the loop edges still pending (those
-        whose error was too small to trigger one), the map drawn again, and its surface margin
-        fitted to its faces (``fit_surface_margin``)."""
+        whose error was too small to trigger one), the map drawn again; the second pass
+        (``second_pass``); the site's axes as heading factors (``site_axes``) and, where they
+        corrected the headings, every scan mapped again at them (``_remap_at_headings``); and the
+        surface margin fitted to the map's faces (``fit_surface_margin``)."""
         if self.cfg.loop_closure and len(self.graph):
             self._optimize_if_needed(final=True)
         if self.cfg.second_pass and self.match_scans and len(self._log) >= 50:
