@@ -1195,6 +1195,11 @@ class Mapper:
             return 0.0
         return float(np.polyfit(t - t[0], d, 1)[0])
 
+    def scan_poses(self) -> np.ndarray:
+        """[n, 3]: every kept scan's pose, at its node's current (optimised) pose."""
+        X = self.graph.poses
+        return np.array([apply(tuple(X[k]), rel) for k, rel, *_ in self._scans]).reshape(-1, 3)
+
     def consistency(self, every: int = 5) -> float:
         """How well the map explains its own scans: the mean fine likelihood-field value of every
         ``every``-th kept scan's points at its final pose (higher: walls drawn once, not smeared or
@@ -1202,10 +1207,8 @@ class Mapper:
         if self.grid is None or not self._scans:
             return 0.0
         f = LikelihoodField(self.grid)
-        X = self.graph.poses
         vals = []
-        for k, rel, ranges, angles, range_min in self._scans[::every]:
-            x, y, th = apply(tuple(X[k]), rel)
+        for (_, _, ranges, angles, range_min), (x, y, th) in zip(self._scans[::every], self.scan_poses()[::every]):
             pts = self.points(ranges, angles, range_min)
             if len(pts):
                 c, s = math.cos(th), math.sin(th)
@@ -1252,8 +1255,7 @@ class Mapper:
         ``theta_std``), and its map is the final one."""
         if not self._log or len(self._log) != len(self._scans):
             return  # a long-running node keeps a few scans per node, not the whole log
-        X = self.graph.poses
-        heads = [float(X[k, 2] + rel[2]) for k, rel, *_ in self._scans]
+        heads = [float(th) for th in self.scan_poses()[:, 2]]
         cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
                       heading_filter=None, prior_theta=theta_std)
         other = Mapper(cfg, clock=self.clock)

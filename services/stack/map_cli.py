@@ -101,6 +101,8 @@ def register(app: typer.Typer) -> None:
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),
             "pose_error_p95_m": round(float(_pct(res.pose_errors, 95)), 4),
+            "final_pose_error_p50_m": round(float(_pct(res.final_pose_errors, 50)), 4) if res.final_pose_errors else None,
+            "final_pose_error_p95_m": round(float(_pct(res.final_pose_errors, 95)), 4) if res.final_pose_errors else None,
             "heading_error_p95_deg": round(math.degrees(float(_pct(res.heading_errors, 95))), 3),
             "odom_noise": [ve, round(math.degrees(drift), 4)], "lidar_noise": not no_lidar_noise, "movers": not no_movers, "seed": seed,
             "yaml": str(out), "pgm": str(out.with_suffix(".pgm")), "png": str(png),
@@ -108,17 +110,23 @@ def register(app: typer.Typer) -> None:
         if json_out:
             json_out.write_text(json.dumps(figures, indent=2) + "\n")
         table = Table(title=f"agv map {world}")
-        for col in ("IoU (occupied)", "explored", "robot time", "wall time", "pose err p95", "final map", "outcome"):
+        for col in ("IoU (occupied)", "explored", "robot time", "wall time", "pose err p95: live / final map",
+                    "final map", "outcome"):
             table.add_column(col, justify="right")
         steps = "+".join(s for s, on in (("second pass", res.second_pass_kept), ("site's axes", res.axes_applied),
                                             ("remapped", res.headings_remapped)) if on)
         table.add_row(f"{res.scores.iou:.3f}", f"{100 * res.scores.explored:.1f} %", f"{res.sim_time:.0f} s",
-                      f"{res.wall_time:.0f} s", f"{figures['pose_error_p95_m']:.3f} m", steps or "first pass", res.outcome)
+                      f"{res.wall_time:.0f} s", _live_final(figures), steps or "first pass", res.outcome)
         console = Console(emoji=False)
         console.print(table)
         console.print(f"map: {out} + {out.with_suffix('.pgm').name}; picture: {png}")
         if res.outcome == "collision":
             raise typer.Exit(1)
+
+
+def _live_final(figures: dict) -> str:
+    final = figures["final_pose_error_p95_m"]
+    return f"{figures['pose_error_p95_m']:.3f} / " + ("-" if final is None else f"{final:.3f} m")
 
 
 def _pct(values, q: float) -> float:

@@ -72,6 +72,8 @@ class ExploreResult:
     truth_poses: list[tuple[float, float, float]] = field(default_factory=list)
     goals: list[tuple[float, float]] = field(default_factory=list)
     pose_errors: list[float] = field(default_factory=list)                   # m, per scan
+    final_poses: list[tuple[float, float, float]] = field(default_factory=list)  # each scan's pose in the final map
+    final_pose_errors: list[float] = field(default_factory=list)             # m, per scan, against the truth
     heading_errors: list[float] = field(default_factory=list)                # rad, per scan
     update_ms: list[float] = field(default_factory=list)
     match_ms: list[float] = field(default_factory=list)
@@ -253,6 +255,11 @@ class Explorer:
         res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
         res.axes_residual, res.axes_applied = self.mapper.axes_residual, self.mapper.axes_applied
         res.headings_remapped = self.mapper.headings_remapped
+        final = self.mapper.scan_poses()
+        if len(final) == len(res.truth_poses):  # every scan kept (agv map's mapper keeps them all)
+            res.final_poses = [tuple(map(float, p)) for p in final]
+            tp = np.asarray(res.truth_poses)
+            res.final_pose_errors = np.hypot(final[:, 0] - tp[:, 0], final[:, 1] - tp[:, 1]).tolist()
         before = self.mapper.grid_before_remap
         if before is not None:
             before.margin = before.fitted_margin()
@@ -405,7 +412,10 @@ def plot_map(res: ExploreResult, out, title: str = ""):
     mp = np.asarray(res.poses).reshape(-1, 3)
     if len(tp):
         ax.plot(tp[:, 0], tp[:, 1], "-", color="tab:green", lw=1.2, alpha=0.8, label="true path")
-        ax.plot(mp[:, 0], mp[:, 1], "--", color="tab:orange", lw=1.0, alpha=0.9, label="mapper's pose")
+        ax.plot(mp[:, 0], mp[:, 1], "--", color="tab:orange", lw=1.0, alpha=0.9, label="mapper's pose (live)")
+        fp = np.asarray(res.final_poses).reshape(-1, 3)
+        if len(fp):
+            ax.plot(fp[:, 0], fp[:, 1], ":", color="tab:blue", lw=1.0, alpha=0.9, label="the final map's poses")
         ax.plot(tp[0, 0], tp[0, 1], "o", color="tab:green", ms=7)
     g = np.asarray(res.goals).reshape(-1, 2)
     if len(g):

@@ -61,6 +61,9 @@ def test_agv_map_end_to_end(tmp_path):
     # the pose graph ran: key scans, and the map before its final optimisation kept for comparison
     assert f["pose_graph_nodes"] > 5 and f["loop_edges"] >= 0 and 0.0 <= f["iou_before_loop_closure"] <= 1.0
     assert f["odom_noise"] == [0.02, 0.5] and f["lidar_noise"]
+    # the final map's own poses against the truth, next to the live pose's (a small room: both a few cm)
+    assert 0.0 < f["final_pose_error_p50_m"] <= f["final_pose_error_p95_m"] < 0.05
+    assert f["pose_error_p95_m"] < 0.05
     grid = load_map_server(out)
     assert (tmp_path / "site.pgm").exists() and (tmp_path / "site.png").stat().st_size > 10_000
     assert (grid.data == OCCUPIED).sum() > 100 and (grid.data == FREE).sum() > 1000
