@@ -423,12 +423,6 @@ def _room_drive(mp: Mapper, steps: int = 320) -> np.ndarray:
     return np.array(poses)
 
 
-def _scan_poses(mp: Mapper) -> np.ndarray:
-    from services.mapper.graph import apply
-
-    return np.array([apply(tuple(mp.graph.poses[k]), rel) for k, rel, *_ in mp._scans])
-
-
 def test_site_axes_take_a_heading_drift_out_of_the_graph() -> None:
     """The room mapped; then its nodes' headings bent by a slow wander (up to 0.6 degrees, one
     sine over the run, as a maze's unmapped corridors bend them one way and then the other):
@@ -476,11 +470,11 @@ def test_remapping_at_the_corrected_headings_draws_the_positions_again() -> None
     g = mp.graph
     n = len(g)
     g.poses[:, 1] += 0.04 * np.sin(np.pi * np.arange(n) / n)
-    bent = np.hypot(*(_scan_poses(mp)[:, :2] - truth[:, :2]).T)
+    bent = np.hypot(*(mp.scan_poses()[:, :2] - truth[:, :2]).T)
     old_grid = mp.grid
     mp._remap_at_headings(math.radians(0.05))
     assert mp.headings_remapped and mp.grid is not old_grid
-    P = _scan_poses(mp)
+    P = mp.scan_poses()
     err = np.hypot(*(P[:, :2] - truth[:, :2]).T)
     assert np.percentile(bent, 95) > 0.03
     # the live mapper's own error on this drive is 6.7 mm p95, 16 mm at worst
