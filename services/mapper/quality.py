@@ -53,10 +53,15 @@ def reachable_free(truth: GridMap, start_xy: tuple[float, float]) -> np.ndarray:
     return labels == lab if lab else np.zeros_like(free)
 
 
+def observable(reach: np.ndarray) -> np.ndarray:
+    """The cells ``iou`` counts: the reachable free cells and the one-cell ring round them."""
+    return ndimage.binary_dilation(reach, np.ones((3, 3), bool))
+
+
 def score_map(built: GridMap, truth: GridMap, start_xy: tuple[float, float]) -> MapScores:
     data = on_lattice(built, truth)
     reach = reachable_free(truth, start_xy)
-    region = ndimage.binary_dilation(reach, np.ones((3, 3), bool))
+    region = observable(reach)
     m_occ, t_occ = data == OCCUPIED, truth.data == OCCUPIED
 
     def iou(mask: np.ndarray) -> float:

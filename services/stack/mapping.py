@@ -385,8 +385,9 @@ def _latest(out) -> tuple[Odometry | None, LaserScan | None]:
 
 def plot_map(res: ExploreResult, out, title: str = ""):
     """The built map (free white, unknown grey, occupied black) over the true walls (red where the
-    world's raster is occupied and the map is not, blue where the map is and the raster is not),
-    the mapper's path, the true path and the frontier goals."""
+    world's raster is occupied and the map is not, within the cells the IoU counts; pale pink for
+    obstacles' insides, which a laser never sees; blue where the map is occupied and the raster is
+    not), the mapper's live and final poses, the true path and the frontier goals."""
     from pathlib import Path as _P
 
     import matplotlib
@@ -395,7 +396,7 @@ def plot_map(res: ExploreResult, out, title: str = ""):
     import matplotlib.pyplot as plt
 
     from common.grid import FREE, OCCUPIED
-    from services.mapper.quality import on_lattice
+    from services.mapper.quality import observable, on_lattice, reachable_free
 
     truth = res.truth
     data = on_lattice(res.grid, truth)
@@ -403,7 +404,11 @@ def plot_map(res: ExploreResult, out, title: str = ""):
     img[data == FREE] = 1.0
     img[data == OCCUPIED] = 0.1
     t_occ, m_occ = truth.data == OCCUPIED, data == OCCUPIED
-    img[t_occ & ~m_occ] = (0.95, 0.35, 0.35)   # a true wall cell the map lacks
+    # red only where the IoU counts a missing cell (the observable ring: a laser never sees an
+    # obstacle's inside); the insides the map rightly leaves unknown are drawn faintly
+    seen = observable(reachable_free(truth, res.start))
+    img[t_occ & ~m_occ & ~seen] = (0.93, 0.86, 0.86)  # a true obstacle's inside, not counted
+    img[t_occ & ~m_occ & seen] = (0.95, 0.35, 0.35)   # a true wall cell the map lacks
     img[m_occ & ~t_occ] = (0.25, 0.45, 0.95)   # a map obstacle the world lacks
     x0, y0, x1, y1 = truth.bounds
     fig, ax = plt.subplots(figsize=(7, 7 * (y1 - y0) / max(x1 - x0, 1e-9) + 0.6))

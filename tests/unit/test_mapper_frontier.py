@@ -6,7 +6,7 @@ import numpy as np
 
 from common.grid import FREE, OCCUPIED, UNKNOWN, GridMap
 from services.mapper.frontier import FrontierConfig, frontier_mask, frontiers, sees
-from services.mapper.quality import score_map
+from services.mapper.quality import observable, reachable_free, score_map
 
 
 def test_frontier_cells_are_free_cells_next_to_unknown():
@@ -86,3 +86,18 @@ def test_goals_keep_off_the_avoid_discs():
     fs = frontiers(g, (0.5, 0.5), cfg, avoid=lane)
     assert len(fs) == 1 and abs(fs[0].centroid[0] - f0.centroid[0]) < 1e-9
     assert np.min(np.hypot(lane[:, 0] - fs[0].goal[0], lane[:, 1] - fs[0].goal[1]) - lane[:, 2]) >= cfg.avoid_margin
+
+
+def test_observable_is_the_reachable_free_cells_and_their_ring() -> None:
+    """A 7 x 7 raster: a 1-cell wall round a 5 x 5 room with a solid 3 x 3 block in its middle.
+    The reachable free cells are the room's 16-cell ring; the observable region adds the walls and
+    the block's outer cells round them, not the block's centre, which a laser never sees."""
+    data = np.full((7, 7), OCCUPIED, np.int8)
+    data[1:6, 1:6] = FREE
+    data[2:5, 2:5] = OCCUPIED
+    truth = GridMap(data, 0.05, (0.0, 0.0))
+    reach = reachable_free(truth, (0.075, 0.075))  # cell (1, 1)
+    assert reach.sum() == 16
+    seen = observable(reach)
+    assert not seen[3, 3] and seen[2, 2] and seen[0, 0] and seen[6, 3]
+    assert seen.sum() == 48  # every cell but the block's centre
