@@ -80,8 +80,8 @@ def summarise(out: Path, names: list[str]) -> list[dict]:
         iou = [r["iou"] for r in runs]
         rows.append({"name": name, "world": WORLDS[name][0], "flags": WORLDS[name][1], "runs": runs,
                      "iou_mean": statistics.fmean(iou), "iou_min": min(iou), "iou_max": max(iou),
-                     "remapped": sum(r.get("remapped", False) for r in runs),
-                     "iou_without_remap_mean": statistics.fmean(r.get("iou_without_remap", r["iou"]) for r in runs),
+                     "remapped": sum(r["remapped"] for r in runs),
+                     "iou_without_remap_mean": statistics.fmean(r["iou_without_remap"] for r in runs),
                      "at_target": sum(v >= TARGET for v in iou), "explored_min": min(r["explored"] for r in runs),
                      "not_done": [r["seed"] for r in runs if r["outcome"] != "done"]})
     return rows

@@ -1255,7 +1255,7 @@ class Mapper:
         ``theta_std``), and its map is the final one."""
         if not self._log or len(self._log) != len(self._scans):
             return  # a long-running node keeps a few scans per node, not the whole log
-        heads = [float(th) for th in self.scan_poses()[:, 2]]
+        heads = self.scan_poses()[:, 2]
         cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
                       heading_filter=None, prior_theta=theta_std)
         other = Mapper(cfg, clock=self.clock)
@@ -1263,12 +1263,12 @@ class Mapper:
         last_odom = self._log[0][1]
         for (stamp, odom, ranges, angles, range_min, _), th in zip(self._log, heads):
             if pred is None:
-                pred = (float(odom[0]), float(odom[1]), th)
+                pred = (float(odom[0]), float(odom[1]), float(th))
             else:
                 # the odometry's increment (good to a mm between scans), turned by the corrected heading
                 dx, dy, _ = relative(tuple(last_odom), tuple(odom))
                 c, s = math.cos(pred[2]), math.sin(pred[2])
-                pred = (pred[0] + c * dx - s * dy, pred[1] + s * dx + c * dy, th)
+                pred = (pred[0] + c * dx - s * dy, pred[1] + s * dx + c * dy, float(th))
             other.update(stamp, pred, ranges, angles, range_min)
             last_odom = odom
         other.finalize()
