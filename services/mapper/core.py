@@ -299,8 +299,31 @@ def face_offsets(u: np.ndarray, v: np.ndarray, nx: np.ndarray, ny: np.ndarray, r
     return np.minimum(frac, 1.0 - frac) * res, axis
 
 
+def _half_normal(d: np.ndarray, s: float) -> np.ndarray:
+    return 2.0 * np.exp(-0.5 * (d / s) ** 2) / (s * math.sqrt(2 * math.pi))
+
+
+def _fit_offsets(d: np.ndarray, half: float, caps: tuple[float, ...], iterations: int,
+                 ) -> tuple[list[float], list[float]]:
+    """EM for the offsets ``d`` as half-normals (weights w_i, spreads s_i, each within ``caps[i]``
+    and at least the one before it) and a uniform over [0, half] for the rest."""
+    k = len(caps)
+    w = [0.5 * share for share in ((1.0,) if k == 1 else (0.8, 0.2))]
+    s = [cap / 2 for cap in caps]
+    for _ in range(iterations):
+        dens = [w[i] * _half_normal(d, s[i]) for i in range(k)]
+        total = sum(dens) + (1.0 - sum(w)) / half
+        for i in range(k):
+            resp = dens[i] / total
+            w[i] = float(resp.mean())
+            spread = math.sqrt(float((resp * d * d).sum()) / max(float(resp.sum()), 1e-12))
+            s[i] = min(max(spread, s[i - 1] if i else 1e-4), caps[i])
+    return w, s
+
+
 def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: int = 30,
-                   max_spread: float = 0.004, iterations: int = 50) -> tuple[float, float, float]:
+                   max_spread: float = 0.004, max_tail: float = 0.012, on_lattice: float = 0.5,
+                   iterations: int = 50) -> tuple[float, float, float]:
     """How far inside a cell a face's mean surface point must lie for the map to mark the cell
     (LogOddsGrid.surface_cells), fitted to this map's faces. Returns (margin, w, s), all in m but w.
 
@@ -314,25 +337,53 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     measured t inside a cell is then marked where it is more likely inside than not:
         (1 - w) / res * Phi(t / s)  >  w * phi(t; s) + (1 - w) / res * (1 - Phi(t / s)).
     With no faces on the lines (w = 0) that is t > 0: the mean surface point's own cell; with most
-    on them, a few s. Under ``min_faces`` faces: ``fallback``."""
+    on them, a few s. Under ``min_faces`` faces: ``fallback``.
+
+    Where the lines hold most faces (w >= ``on_lattice``, a site on the lattice), the pose's error
+    is not one half-normal: it varies over the site (a warehouse's far aisles are mapped 5-10 mm
+    off where the near ones are 2 mm off), so the on-line faces are fitted as two, the second as
+    wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes w1 phi(t; s1) + w2 phi(t; s2),
+    w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share, so the
+    one-component fit stands."""
     from scipy.special import ndtr
 
     d = np.asarray(offsets, np.float64)
     if len(d) < min_faces:
         return fallback, float("nan"), float("nan")
     half = res / 2
-    w, s = 0.5, max_spread / 2
-    for _ in range(iterations):
-        on = w * 2.0 * np.exp(-0.5 * (d / s) ** 2) / (s * math.sqrt(2 * math.pi))
-        resp = on / (on + (1.0 - w) / half)
-        w = float(resp.mean())
-        s = min(max(math.sqrt(float((resp * d * d).sum()) / max(float(resp.sum()), 1e-12)), 1e-4), max_spread)
+    w, s = _fit_offsets(d, half, (max_spread, max_tail), iterations)
+    if sum(w) < on_lattice:
+        w, s = _fit_offsets(d, half, (max_spread,), iterations)
+    on = sum(w)
     t = np.linspace(0.0, half, 251)
-    p_in = ndtr(t / s)
-    inside = (1.0 - w) / res * p_in
-    outside = w * np.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi)) + (1.0 - w) / res * (1.0 - p_in)
+    p_in = ndtr(t / s[0])
+    inside = (1.0 - on) / res * p_in
+    outside = sum(wi * np.exp(-0.5 * (t / si) ** 2) / (si * math.sqrt(2 * math.pi)) for wi, si in zip(w, s))
+    outside = outside + (1.0 - on) / res * (1.0 - p_in)
     ok = inside > outside
-    return (float(t[np.argmax(ok)]) if ok.any() else half), w, s
+    return (float(t[np.argmax(ok)]) if ok.any() else half), on, s[0]
+
+
+def axis_aligned_faces(shape: tuple[int, int], r: np.ndarray, c: np.ndarray, u: np.ndarray, v: np.ndarray,
+                       tolerance: float = math.radians(5.0), max_flatness: float = 0.15) -> np.ndarray:
+    """Whether each face cell (r, c), its mean surface point at lattice coordinates (u, v), lies on
+    a face along an axis: the principal direction of the surface points of it and its face
+    neighbours (3 x 3) within ``tolerance`` of x or y. A cell whose neighbourhood is no line (a
+    corner: the smaller principal spread over ``max_flatness`` of the larger) or has under 3 face
+    cells counts as aligned (the margin stands). The returns' own normals are no help here: at a
+    grazing angle their mean tilts by 20 degrees or more."""
+    grids = [np.zeros(shape) for _ in range(6)]
+    for g, val in zip(grids, (np.ones(len(r)), u, v, u * u, u * v, v * v)):
+        g[r, c] = val
+    box = np.ones((3, 3))
+    n, su, sv, suu, suv, svv = (ndimage.convolve(g, box, mode="constant")[r, c] for g in grids)
+    mu, mv = su / np.maximum(n, 1), sv / np.maximum(n, 1)
+    cuu, cuv, cvv = suu / np.maximum(n, 1) - mu * mu, suv / np.maximum(n, 1) - mu * mv, svv / np.maximum(n, 1) - mv * mv
+    direction = 0.5 * np.arctan2(2 * cuv, cuu - cvv)
+    off_axis = np.abs(np.remainder(direction + math.pi / 4, math.pi / 2) - math.pi / 4)
+    mean, spread = (cuu + cvv) / 2, np.sqrt(np.maximum(((cuu - cvv) / 2) ** 2 + cuv * cuv, 0.0))
+    flatness = np.sqrt(np.maximum(mean - spread, 0.0) / np.maximum(mean + spread, 1e-12))
+    return (n < 3) | (flatness > max_flatness) | (off_axis <= tolerance)
 
 
 class LogOddsGrid:
@@ -459,14 +510,19 @@ class LogOddsGrid:
         """Cells an obstacle only partly covers: where an occupied cell's mean measured surface
         point (the mean of many returns: a few mm, where one return is +-1 cm) lies in a
         neighbouring cell, at least ``margin`` inside it, that cell holds the obstacle's face too
-        (a face 1-2 cm into a cell, which the marks half a cell behind it step over)."""
+        (a face 1-2 cm into a cell, which the marks half a cell behind it step over). The margin
+        fitted at the end of a run (``self.margin``, lattice_margin) is about faces on lattice
+        lines, which only an axis-aligned face can be: a tilted face's cells take none
+        (axis_aligned_faces)."""
         occ = self.occupied()
         out = np.zeros(occ.shape, bool)
         r, c, u, v, _ = self._faces(min_hits)
         if not len(r):
             return out
-        if margin is None:
-            margin = self.cfg.surface_margin if self.margin is None else self.margin
+        if margin is None and self.margin is not None:
+            margin = np.where(axis_aligned_faces(occ.shape, r, c, u, v), self.margin, 0.0)
+        elif margin is None:
+            margin = self.cfg.surface_margin
         sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * self.cfg.resolution >= margin
         moved = ((sr != r) | (sc != c)) & inside & (np.abs(sr - r) <= 1) & (np.abs(sc - c) <= 1)

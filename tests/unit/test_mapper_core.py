@@ -18,6 +18,7 @@ from services.mapper.core import (
     MapperConfig,
     ScanMatcher,
     SiteAxesConfig,
+    axis_aligned_faces,
     axis_rotation,
     compose,
     face_offsets,
@@ -373,6 +374,97 @@ def test_lattice_margin_fits_where_the_faces_lie():
     assert w > 0.97 and m >= 0.02
     # too few faces to fit: the fallback
     assert lattice_margin(np.full(10, 0.01), 0.05, fallback=0.006)[0] == 0.006
+
+
+def _two_tail_margin_by_hand(w1: float, s1: float, w2: float, s2: float, res: float = 0.05) -> float:
+    """The smallest t where (1-w)/res Phi(t/s1) > w1 phi(t; s1) + w2 phi(t; s2) + (1-w)/res (1 - Phi(t/s1))."""
+    w = w1 + w2
+
+    def f(t: float) -> float:
+        def phi(s: float) -> float:
+            return math.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi))
+        cdf = 0.5 * (1 + math.erf(t / (s1 * math.sqrt(2))))
+        return (1 - w) / res * cdf - w1 * phi(s1) - w2 * phi(s2) - (1 - w) / res * (1 - cdf)
+    lo, hi = 0.0, res / 2
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if f(mid) > 0 else (mid, hi)
+    return hi
+
+
+def test_lattice_margin_on_a_lattice_site_takes_the_wide_tail_of_its_pose_error():
+    """A site on the lattice (80 % of the faces on lines) whose far part is mapped worse: of the
+    on-line faces, 3 in 4 are measured with 1.5 mm of error and 1 in 4 with 6 mm. One half-normal
+    misses the tail (its margin is under 5 mm, so the faces measured 5-10 mm out each mark a cell
+    the world's raster leaves free); the two-component rule's margin is near the hand-solved one for
+    the true mixture (9.3 mm). Off the lattice the wide component is not fitted at all."""
+    rng = np.random.default_rng(0)
+    d = np.r_[np.abs(rng.normal(0.0, 0.0015, 3000)), np.abs(rng.normal(0.0, 0.006, 1000)), rng.uniform(0.0, 0.025, 1000)]
+    m, w, s = lattice_margin(d, 0.05, fallback=0.006)
+    m_one, _, _ = lattice_margin(d, 0.05, fallback=0.006, on_lattice=1.01)  # forced to one half-normal
+    assert abs(w - 0.8) < 0.05 and abs(s - 0.0015) < 0.0003
+    assert m_one < 0.005 and m > m_one + 0.002
+    assert abs(m - _two_tail_margin_by_hand(0.6, 0.0015, 0.2, 0.006)) < 0.0015
+    # a site off the lattice with a few faces near lines: the one-component fit, exactly
+    d = np.r_[np.abs(rng.normal(0.0, 0.004, 300)), rng.uniform(0.0, 0.025, 1700)]
+    assert lattice_margin(d, 0.05, fallback=0.006) == lattice_margin(d, 0.05, fallback=0.006, on_lattice=1.01)
+
+
+def test_axis_aligned_faces_by_the_principal_direction_of_their_neighbours():
+    # surface points (u, v in cells) along a face at v = 8.3 (along x), one per cell of row 8
+    u = np.arange(10, 20) + 0.5
+    r, c, uu, vv = np.full(10, 8), np.arange(10, 20), u, np.full(10, 8.3)
+    assert axis_aligned_faces((40, 40), r, c, uu, vv).all()
+    # a face tilted by 2 degrees still is; one tilted by 30 degrees is not (its two end cells on
+    # each side left out: their neighbourhoods are too small to say)
+    t = np.arange(0.0, 14.0, 0.7)
+    for deg, want in ((2.0, True), (30.0, False)):
+        a = math.radians(deg)
+        uu, vv = 5.0 + t * math.cos(a), 20.0 + t * math.sin(a)
+        r, c = np.floor(vv).astype(int), np.floor(uu).astype(int)
+        cells = np.unique(np.c_[r, c], axis=0)
+        # one mean point per cell, as _faces gives
+        mu = np.array([uu[(r == i) & (c == j)].mean() for i, j in cells])
+        mv = np.array([vv[(r == i) & (c == j)].mean() for i, j in cells])
+        got = axis_aligned_faces((40, 40), cells[:, 0], cells[:, 1], mu, mv)
+        assert (got[2:-2] == want).all(), (deg, got)
+    # a corner (two faces meeting): no line, the margin stands
+    r = np.r_[np.full(5, 10), np.arange(11, 16)]
+    c = np.r_[np.arange(10, 15), np.full(5, 10)]
+    assert axis_aligned_faces((40, 40), r, c, c + 0.5, r + 0.5)[0]
+
+
+def test_the_fitted_margin_holds_for_axis_faces_only():
+    """A face along y measured 4 mm inside the next cell, and a face tilted by 30 degrees: with a
+    fitted margin of 10 mm, the axis face marks no cell (the margin's job: a face on a lattice line,
+    measured off by the pose's error), while the tilted face's cells are marked as with no margin
+    (a tilted face cannot lie on a line)."""
+    cfg = MapperConfig()
+    res = cfg.resolution
+    g = LogOddsGrid(cfg, center=(0.0, 0.0), size=4.0)
+    ox, oy = g.origin
+
+    def face(us: np.ndarray, vs: np.ndarray, nx: float, ny: float) -> None:
+        # each surface point's mark half a cell into the obstacle along the normal, 10 returns each
+        hu, hv = us + 0.5 * nx, vs + 0.5 * ny
+        for su, sv, mu, mv in zip(us, vs, hu, hv):
+            rr, cc = int(math.floor(mv)), int(math.floor(mu))
+            g.L[rr, cc] = cfg.l_max
+            g.hits[rr, cc] += 10 * np.array([ox + mu * res, oy + mv * res, 1.0, ox + su * res, oy + sv * res], np.float32)
+
+    v = np.arange(5, 35) + 0.5
+    face(np.full(len(v), 20.0 - 0.08), v, 1.0, 0.0)  # x = 20 cells - 4 mm: the obstacle at +x
+    a = math.radians(30.0)
+    t = np.arange(0.0, 25.0, 1.0)
+    face(45.0 + t * math.cos(a), 10.0 + t * math.sin(a), -math.sin(a), math.cos(a))
+    g.margin = 0.01
+    fitted, none = g.surface_cells(), g.surface_cells(margin=0.0)
+    axis_cols = slice(15, 25)
+    assert none[:, axis_cols].any() and not fitted[:, axis_cols].any()
+    tilted = none[:, 40:]
+    uniform = g.surface_cells(margin=0.01)[:, 40:]
+    assert tilted.sum() >= 4 and uniform.sum() < tilted.sum()  # a margin for all would lose some
+    assert (fitted[:, 40:] == tilted).all()
 
 
 def test_face_offsets_measure_across_the_face_and_keep_only_axis_aligned_faces():
