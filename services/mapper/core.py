@@ -339,21 +339,23 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     With no faces on the lines (w = 0) that is t > 0: the mean surface point's own cell; with most
     on them, a few s. Under ``min_faces`` faces: ``fallback``.
 
-    Where the lines hold most faces (w >= ``on_lattice``, a site on the lattice), the pose's error
+    Where the lines hold most faces (the one-component fit's w >= ``on_lattice``: a site on the
+    lattice), the pose's error
     is not one half-normal: it varies over the site (a warehouse's far aisles are mapped 5-10 mm
     off where the near ones are 2 mm off), so the on-line faces are fitted as two, the second as
     wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes w1 phi(t; s1) + w2 phi(t; s2),
-    w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share, so the
-    one-component fit stands."""
+    w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share (a
+    clutter room's faces, fitted two-component, came out 80 % "on the lines" with a 16 mm margin,
+    and lost half its map), so the one-component fit stands."""
     from scipy.special import ndtr
 
     d = np.asarray(offsets, np.float64)
     if len(d) < min_faces:
         return fallback, float("nan"), float("nan")
     half = res / 2
-    w, s = _fit_offsets(d, half, (max_spread, max_tail), iterations)
-    if sum(w) < on_lattice:
-        w, s = _fit_offsets(d, half, (max_spread,), iterations)
+    w, s = _fit_offsets(d, half, (max_spread,), iterations)
+    if w[0] >= on_lattice:
+        w, s = _fit_offsets(d, half, (max_spread, max_tail), iterations)
     on = sum(w)
     t = np.linspace(0.0, half, 251)
     p_in = ndtr(t / s[0])

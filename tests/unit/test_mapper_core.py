@@ -408,6 +408,14 @@ def test_lattice_margin_on_a_lattice_site_takes_the_wide_tail_of_its_pose_error(
     # a site off the lattice with a few faces near lines: the one-component fit, exactly
     d = np.r_[np.abs(rng.normal(0.0, 0.004, 300)), rng.uniform(0.0, 0.025, 1700)]
     assert lattice_margin(d, 0.05, fallback=0.006) == lattice_margin(d, 0.05, fallback=0.006, on_lattice=1.01)
+    # a generated clutter room's faces: most 2.5-12.5 mm off the lines (gen:clutter:seed=1, seed 0
+    # of agv map). Two components would call 80 % of them on the lines with a 2 cm margin, and drop
+    # their cells; the one-component fit finds few on the lines, so the two are not fitted
+    d = np.r_[rng.uniform(0.0025, 0.0125, 1400), rng.uniform(0.0, 0.025, 600)]
+    m, w, _ = lattice_margin(d, 0.05, fallback=0.006)
+    m_two, w_two, _ = lattice_margin(d, 0.05, fallback=0.006, on_lattice=0.0)  # two fitted regardless
+    assert w < 0.3 and m < 0.005
+    assert w_two > 0.6 and m_two > 0.015
 
 
 def test_axis_aligned_faces_by_the_principal_direction_of_their_neighbours():
