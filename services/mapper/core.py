@@ -340,10 +340,9 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     on them, a few s. Under ``min_faces`` faces: ``fallback``.
 
     Where the lines hold most faces (the one-component fit's w >= ``on_lattice``: a site on the
-    lattice), the pose's error
-    is not one half-normal: it varies over the site (a warehouse's far aisles are mapped 5-10 mm
-    off where the near ones are 2 mm off), so the on-line faces are fitted as two, the second as
-    wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes w1 phi(t; s1) + w2 phi(t; s2),
+    lattice), the pose's error is not one half-normal: it varies over the site (a warehouse's far
+    aisles are mapped 5-10 mm off where the near ones are 2 mm off), so the on-line faces are
+    fitted as two, the second as wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes w1 phi(t; s1) + w2 phi(t; s2),
     w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share (a
     clutter room's faces, fitted two-component, came out 80 % "on the lines" with a 16 mm margin,
     and lost half its map), so the one-component fit stands."""
@@ -360,8 +359,8 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     t = np.linspace(0.0, half, 251)
     p_in = ndtr(t / s[0])
     inside = (1.0 - on) / res * p_in
-    outside = sum(wi * np.exp(-0.5 * (t / si) ** 2) / (si * math.sqrt(2 * math.pi)) for wi, si in zip(w, s))
-    outside = outside + (1.0 - on) / res * (1.0 - p_in)
+    # an on-line face measured t outward: half of its half-normal, w_i phi(t; s_i)
+    outside = sum(wi * _half_normal(t, si) / 2 for wi, si in zip(w, s)) + (1.0 - on) / res * (1.0 - p_in)
     ok = inside > outside
     return (float(t[np.argmax(ok)]) if ok.any() else half), on, s[0]
 

@@ -345,12 +345,15 @@ def test_off_the_lattice_a_face_a_few_mm_into_a_cell_marks_it():
     assert not g.surface_cells(margin=0.01)[int(r), int(c)]
 
 
-def _margin_by_hand(w: float, s: float, res: float = 0.05) -> float:
-    """The smallest t where (1-w)/res Phi(t/s) > w phi(t; s) + (1-w)/res (1 - Phi(t/s)), by bisection."""
+def _margin_by_hand(*on_line: tuple[float, float], res: float = 0.05) -> float:
+    """The smallest t where (1-w)/res Phi(t/s1) > sum_i w_i phi(t; s_i) + (1-w)/res (1 - Phi(t/s1)),
+    for the on-line components (w_i, s_i), w = sum w_i, by bisection."""
+    w, s1 = sum(wi for wi, _ in on_line), on_line[0][1]
+
     def f(t: float) -> float:
-        phi = math.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi))
-        cdf = 0.5 * (1 + math.erf(t / (s * math.sqrt(2))))
-        return (1 - w) / res * cdf - w * phi - (1 - w) / res * (1 - cdf)
+        phi = sum(wi * math.exp(-0.5 * (t / si) ** 2) / (si * math.sqrt(2 * math.pi)) for wi, si in on_line)
+        cdf = 0.5 * (1 + math.erf(t / (s1 * math.sqrt(2))))
+        return (1 - w) / res * cdf - phi - (1 - w) / res * (1 - cdf)
     lo, hi = 0.0, res / 2
     for _ in range(60):
         mid = (lo + hi) / 2
@@ -368,28 +371,12 @@ def test_lattice_margin_fits_where_the_faces_lie():
     d = np.r_[np.abs(rng.normal(0.0, 0.0015, 1600)), rng.uniform(0.0, 0.025, 400)]
     m, w, s = lattice_margin(d, 0.05, fallback=0.006)
     assert abs(w - 0.8) < 0.03 and abs(s - 0.0015) < 0.0002
-    assert abs(m - _margin_by_hand(0.8, 0.0015)) < 3e-4 and 0.003 < m < 0.006
+    assert abs(m - _margin_by_hand((0.8, 0.0015))) < 3e-4 and 0.003 < m < 0.006
     # every face on a line: a neighbouring cell is never the face's (the margin is half a cell)
     m, w, _ = lattice_margin(np.abs(rng.normal(0.0, 0.0015, 500)), 0.05, fallback=0.006)
     assert w > 0.97 and m >= 0.02
     # too few faces to fit: the fallback
     assert lattice_margin(np.full(10, 0.01), 0.05, fallback=0.006)[0] == 0.006
-
-
-def _two_tail_margin_by_hand(w1: float, s1: float, w2: float, s2: float, res: float = 0.05) -> float:
-    """The smallest t where (1-w)/res Phi(t/s1) > w1 phi(t; s1) + w2 phi(t; s2) + (1-w)/res (1 - Phi(t/s1))."""
-    w = w1 + w2
-
-    def f(t: float) -> float:
-        def phi(s: float) -> float:
-            return math.exp(-0.5 * (t / s) ** 2) / (s * math.sqrt(2 * math.pi))
-        cdf = 0.5 * (1 + math.erf(t / (s1 * math.sqrt(2))))
-        return (1 - w) / res * cdf - w1 * phi(s1) - w2 * phi(s2) - (1 - w) / res * (1 - cdf)
-    lo, hi = 0.0, res / 2
-    for _ in range(60):
-        mid = (lo + hi) / 2
-        lo, hi = (lo, mid) if f(mid) > 0 else (mid, hi)
-    return hi
 
 
 def test_lattice_margin_on_a_lattice_site_takes_the_wide_tail_of_its_pose_error():
@@ -404,7 +391,7 @@ def test_lattice_margin_on_a_lattice_site_takes_the_wide_tail_of_its_pose_error(
     m_one, _, _ = lattice_margin(d, 0.05, fallback=0.006, on_lattice=1.01)  # forced to one half-normal
     assert abs(w - 0.8) < 0.05 and abs(s - 0.0015) < 0.0003
     assert m_one < 0.005 and m > m_one + 0.002
-    assert abs(m - _two_tail_margin_by_hand(0.6, 0.0015, 0.2, 0.006)) < 0.0015
+    assert abs(m - _margin_by_hand((0.6, 0.0015), (0.2, 0.006))) < 0.0015
     # a site off the lattice with a few faces near lines: the one-component fit, exactly
     d = np.r_[np.abs(rng.normal(0.0, 0.004, 300)), rng.uniform(0.0, 0.025, 1700)]
     assert lattice_margin(d, 0.05, fallback=0.006) == lattice_margin(d, 0.05, fallback=0.006, on_lattice=1.01)
