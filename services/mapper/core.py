@@ -340,11 +340,11 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     on them, a few s. Under ``min_faces`` faces: ``fallback``.
 
     Where the lines hold most faces (the one-component fit's w >= ``on_lattice``: a site on the
-    lattice), the pose's error is not one half-normal: it varies over the site (a warehouse's far
-    aisles are mapped 5-10 mm off where the near ones are 2 mm off), so the on-line faces are
-    fitted as two, the second as wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes w1 phi(t; s1) + w2 phi(t; s2),
-    w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share (a
-    clutter room's faces, fitted two-component, came out 80 % "on the lines" with a 16 mm margin,
+    lattice), the pose's error is not one half-normal: it is not the same over the whole site (the
+    warehouse's on-line faces: most within 2 mm of their line, a fifth 5-12 mm off), so they are
+    fitted as two, the second as wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes
+    w1 phi(t; s1) + w2 phi(t; s2), w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share (a
+    clutter room's faces, fitted two-component, came out 64 % "on the lines" with a 16 mm margin,
     and lost half its map), so the one-component fit stands."""
     from scipy.special import ndtr
 
