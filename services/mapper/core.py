@@ -343,9 +343,9 @@ def lattice_margin(offsets: np.ndarray, res: float, fallback: float, min_faces: 
     lattice), the pose's error is not one half-normal: it is not the same over the whole site (the
     warehouse's on-line faces: most within 2 mm of their line, a fifth 5-12 mm off), so they are
     fitted as two, the second as wide as ``max_tail``, and both enter the rule (w phi(t; s) becomes
-    w1 phi(t; s1) + w2 phi(t; s2), w = w1 + w2; s is s1). Elsewhere a wide component would only take the uniform's share (a
-    clutter room's faces, fitted two-component, came out 64 % "on the lines" with a 16 mm margin,
-    and lost half its map), so the one-component fit stands."""
+    w1 phi(t; s1) + w2 phi(t; s2), w = w1 + w2; s is s1). Elsewhere a wide component would only
+    take the uniform's share (a clutter room's faces, fitted two-component, came out 64 % "on the
+    lines" with a 16 mm margin, and lost half its map), so the one-component fit stands."""
     from scipy.special import ndtr
 
     d = np.asarray(offsets, np.float64)
@@ -378,8 +378,9 @@ def axis_aligned_faces(shape: tuple[int, int], r: np.ndarray, c: np.ndarray, u: 
         g[r, c] = val
     box = np.ones((3, 3))
     n, su, sv, suu, suv, svv = (ndimage.convolve(g, box, mode="constant")[r, c] for g in grids)
-    mu, mv = su / np.maximum(n, 1), sv / np.maximum(n, 1)
-    cuu, cuv, cvv = suu / np.maximum(n, 1) - mu * mu, suv / np.maximum(n, 1) - mu * mv, svv / np.maximum(n, 1) - mv * mv
+    k = np.maximum(n, 1)
+    mu, mv = su / k, sv / k
+    cuu, cuv, cvv = suu / k - mu * mu, suv / k - mu * mv, svv / k - mv * mv
     direction = 0.5 * np.arctan2(2 * cuv, cuu - cvv)
     off_axis = np.abs(np.remainder(direction + math.pi / 4, math.pi / 2) - math.pi / 4)
     mean, spread = (cuu + cvv) / 2, np.sqrt(np.maximum(((cuu - cvv) / 2) ** 2 + cuv * cuv, 0.0))
@@ -520,10 +521,9 @@ class LogOddsGrid:
         r, c, u, v, _ = self._faces(min_hits)
         if not len(r):
             return out
-        if margin is None and self.margin is not None:
-            margin = np.where(axis_aligned_faces(occ.shape, r, c, u, v), self.margin, 0.0)
-        elif margin is None:
-            margin = self.cfg.surface_margin
+        if margin is None:
+            margin = (self.cfg.surface_margin if self.margin is None
+                      else np.where(axis_aligned_faces(occ.shape, r, c, u, v), self.margin, 0.0))
         sc, sr = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         inside = np.minimum(np.minimum(u - sc, sc + 1 - u), np.minimum(v - sr, sr + 1 - v)) * self.cfg.resolution >= margin
         moved = ((sr != r) | (sc != c)) & inside & (np.abs(sr - r) <= 1) & (np.abs(sc - c) <= 1)
