@@ -126,6 +126,9 @@ class MapperConfig:
     surface_margin: float = 0.006  # m: ... when their mean face lies this far inside it (the live map's; at 4 mm the warehouse's racks, on cell boundaries, gained cells under ~8 mm pose error)
     fit_surface_margin: bool = True  # at the end of a mapping run (Mapper.finalize) the margin is fitted to the map's faces (lattice_margin)
     normal_gap: float = 0.6       # m: neighbouring returns this near (and in line) give a return its surface normal
+    normal_fit: int = 0           # beams either side fitted by a line for a return's normal, where it fits (0: the +-1 chord only)
+    normal_rms: float = 0.015     # m: ... the fit's rms off its line under this (a straight face: the range noise, 10 mm)
+    final_normal_fit: int = 10    # normal_fit for the final map (Mapper.finalize), drawn again at the final poses; 0: not done
     grow_margin: float = 2.0      # m of room added when a scan reaches past the grid
     # scan matching
     sigma: float = 0.05           # m, the fine likelihood field
@@ -199,12 +202,41 @@ def trace_cells(r0, c0, r1, c1) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------- scan end points
+def fitted_normals(px: np.ndarray, py: np.ndarray, ok: np.ndarray, idx: np.ndarray, k: int, gap: float,
+                    rms: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface normals of the returns ``idx`` from a total-least-squares line through the 2k + 1
+    returns round each (beams idx - k .. idx + k, every one valid and within ``gap`` per beam of the
+    middle one): (has, nx, ny), has where the line fits them within ``rms`` (a straight face, not an
+    edge or a corner). The sign is not fixed.
+
+    Why: the chord between the +-1 neighbours is 17 mm long at 1 m (a 0.5 degree fan) against 10 mm
+    of range noise, so its normal is off by tens of degrees, and near a grazing view it flips
+    towards the robot. The hit_depth move then puts the mark along the wall, or in the free cell in
+    front of it. A line through 21 returns is off by a degree or two."""
+    n = len(px)
+    off = np.arange(-k, k + 1)
+    w = idx[:, None] + off[None, :]
+    inside = (w >= 0) & (w < n)
+    w = np.clip(w, 0, n - 1)
+    X, Y = px[w], py[w]
+    d2 = (X - px[idx, None]) ** 2 + (Y - py[idx, None]) ** 2
+    good = (inside & ok[w] & (d2 < (gap * np.abs(off)[None, :] + 1e-9) ** 2)).all(axis=1)
+    mx, my = X.mean(axis=1, keepdims=True), Y.mean(axis=1, keepdims=True)
+    dx, dy = X - mx, Y - my
+    sxx, syy, sxy = (dx * dx).mean(1), (dy * dy).mean(1), (dx * dy).mean(1)
+    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # the scatter's principal direction: the line's
+    nx, ny = -np.sin(ang), np.cos(ang)
+    res2 = ((dx * nx[:, None] + dy * ny[:, None]) ** 2).mean(1)
+    return good & (res2 < rms * rms), nx, ny
+
+
 def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range_min: float = 0.0,
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The beams' end points in the robot frame, each moved ``hit_depth`` into its obstacle.
 
     The surface's normal at a return comes from its two neighbours' returns (when both are within
-    ``normal_gap`` of it); the point moves along that normal, away from the robot, so a wall seen at
+    ``normal_gap`` of it), or with ``normal_fit`` from a line through the returns round it
+    (fitted_normals; the final map's); the point moves along that normal, away from the robot, so a wall seen at
     a grazing angle is marked in its own cells, not half the time in the free cell before its
     face (a move along the ray would barely enter it). Without neighbours it moves along the ray.
     Returns (index of the beam, points [k, 2], trace end [k, 2]: where the free cells stop)."""
@@ -231,7 +263,11 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range
     tx, ty = px[nxt] - px[prv], py[nxt] - py[prv]
     tn = np.hypot(tx, ty)
     has &= tn > 1e-9
-    nx, ny = np.where(has, -ty / np.maximum(tn, 1e-12), c[idx]), np.where(has, tx / np.maximum(tn, 1e-12), s[idx])
+    nx, ny = -ty / np.maximum(tn, 1e-12), tx / np.maximum(tn, 1e-12)
+    if cfg.normal_fit:  # a line through the 2k + 1 returns round it where they lie on one, else the chord
+        fit, fx, fy = fitted_normals(px, py, ok, idx, cfg.normal_fit, cfg.normal_gap, cfg.normal_rms)
+        nx, ny, has = np.where(fit, fx, nx), np.where(fit, fy, ny), has | fit
+    nx, ny = np.where(has, nx, c[idx]), np.where(has, ny, s[idx])
     flip = nx * c[idx] + ny * s[idx] < 0  # point the normal away from the robot (into the obstacle)
     nx, ny = np.where(flip, -nx, nx), np.where(flip, -ny, ny)
     d = cfg.hit_depth
@@ -943,6 +979,7 @@ class Mapper:
         self.axes_residual: float | None = None  # rad: the p90 of |node heading - site-axes measurement| (finalize)
         self.axes_applied = False  # finalize optimised the graph with the site's axes
         self.headings_remapped = False  # ... and then mapped every scan again at the corrected headings
+        self.normals_fitted = False  # finalize drew the final map with fitted normals (final_normal_fit)
         self.grid_before_remap: LogOddsGrid | None = None  # the map that remapping replaced (for its score)
 
     def reset(self) -> None:
@@ -1176,10 +1213,11 @@ class Mapper:
         self.correction = compose(compose(after, inverse(before)), self.correction)
         self._rebuild()
 
-    def _rebuild(self) -> None:
-        """The grid drawn again from every scan at its node's optimised pose."""
+    def _rebuild(self, cfg: MapperConfig | None = None) -> None:
+        """The grid drawn again from every scan at its node's optimised pose (marked as ``cfg``
+        says; this mapper's own by default)."""
         X = self.graph.poses
-        grid = LogOddsGrid(self.cfg, (float(X[0, 0]), float(X[0, 1])))
+        grid = LogOddsGrid(cfg or self.cfg, (float(X[0, 0]), float(X[0, 1])))
         for k, rel, ranges, angles, range_min in self._scans:
             grid.integrate(apply(tuple(X[k]), rel), ranges, angles, range_min)
         grid.shape_version = (self.grid.shape_version + 1) if self.grid is not None else 0
@@ -1191,8 +1229,9 @@ class Mapper:
         """The end of a mapping run: one optimisation over the loop edges still pending (those
         whose error was too small to trigger one), the map drawn again; the second pass
         (``second_pass``); the site's axes as heading factors (``site_axes``) and, where they
-        corrected the headings, every scan mapped again at them (``_remap_at_headings``); and the
-        surface margin fitted to the map's faces (``fit_surface_margin``)."""
+        corrected the headings, every scan mapped again at them (``_remap_at_headings``); the map
+        drawn once more with fitted surface normals (``final_normal_fit``); and the surface margin
+        fitted to the map's faces (``fit_surface_margin``)."""
         if self.cfg.loop_closure and len(self.graph):
             self._optimize_if_needed(final=True)
         if self.cfg.second_pass and self.match_scans and len(self._log) >= 50:
@@ -1201,6 +1240,11 @@ class Mapper:
             self._site_axes(self.cfg.site_axes)
             if self.axes_applied and self.cfg.site_axes.remap_theta > 0:
                 self._remap_at_headings(self.cfg.site_axes.remap_theta)
+        if self.cfg.final_normal_fit and self.grid is not None and self._log and len(self._log) == len(self._scans):
+            # the final map's marks along fitted normals (fitted_normals); the live map keeps the
+            # +-1 chord, so the exploration does not change with it
+            self._rebuild(replace(self.cfg, normal_fit=self.cfg.final_normal_fit))
+            self.normals_fitted = True
         if self.cfg.fit_surface_margin and self.grid is not None:
             # over the whole site's faces: where they lie against the lattice (lattice_margin). The
             # live map keeps the fixed margin, so the exploration does not change with the fit
@@ -1279,7 +1323,7 @@ class Mapper:
         held it already (an open warehouse) the first map stays."""
         if not self.cfg.loop_closure:
             return
-        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
+        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None, final_normal_fit=0,
                       heading_filter=HeadingFilterConfig(drift=self.fitted_drift()))
         other = Mapper(cfg, clock=self.clock)
         for stamp, odom, ranges, angles, range_min, _ in self._log:
@@ -1295,7 +1339,7 @@ class Mapper:
         """Take another pass's graph, scans and map as this one's (keeping this run's log, its
         config and what finalize recorded so far)."""
         keep = {k: self.__dict__[k] for k in ("_log", "consistency_scores", "second_pass_kept",
-                                              "axes_residual", "axes_applied", "headings_remapped",
+                                              "axes_residual", "axes_applied", "headings_remapped", "normals_fitted",
                                               "grid_before_remap")}
         self.__dict__.update({k: v for k, v in other.__dict__.items() if k != "cfg"})
         self.__dict__.update(keep)
@@ -1313,7 +1357,7 @@ class Mapper:
         if not self._log or len(self._log) != len(self._scans):
             return  # a long-running node keeps a few scans per node, not the whole log
         heads = self.scan_poses()[:, 2]
-        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None,
+        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None, final_normal_fit=0,
                       heading_filter=None, prior_theta=theta_std)
         other = Mapper(cfg, clock=self.clock)
         pred: tuple[float, float, float] | None = None

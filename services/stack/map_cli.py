@@ -97,6 +97,7 @@ def register(app: typer.Typer) -> None:
             "consistency": [round(c, 5) for c in res.consistency] if res.consistency else None,
             "axes_residual_deg": round(math.degrees(res.axes_residual), 3) if res.axes_residual is not None else None,
             "axes_applied": res.axes_applied, "headings_remapped": res.headings_remapped,
+            "normals_fitted": res.normals_fitted,
             "pose_graph_nodes": res.nodes, "loop_edges": res.loop_edges,
             "reachable_m2": round(res.scores.reachable_m2, 2), "known_m2": round(res.scores.known_m2, 2),
             "robot_s": round(res.sim_time, 1), "wall_s": round(res.wall_time, 1), "goals": len(res.goals),
@@ -114,7 +115,8 @@ def register(app: typer.Typer) -> None:
                     "final map", "outcome"):
             table.add_column(col, justify="right")
         steps = "+".join(s for s, on in (("second pass", res.second_pass_kept), ("site's axes", res.axes_applied),
-                                            ("remapped", res.headings_remapped)) if on)
+                                            ("remapped", res.headings_remapped),
+                                            ("fitted normals", res.normals_fitted)) if on)
         table.add_row(f"{res.scores.iou:.3f}", f"{100 * res.scores.explored:.1f} %", f"{res.sim_time:.0f} s",
                       f"{res.wall_time:.0f} s", _live_final(figures), steps or "first pass", res.outcome)
         console = Console(emoji=False)

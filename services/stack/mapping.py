@@ -86,6 +86,7 @@ class ExploreResult:
     axes_residual: float | None = None  # rad: p90 of |node heading - the site's axes' measurement| (Mapper._site_axes)
     axes_applied: bool = False  # ... over its trigger: the graph optimised with the axes as heading factors
     headings_remapped: bool = False  # ... and every scan matched again at its corrected heading (Mapper._remap_at_headings)
+    normals_fitted: bool = False    # the final map drawn with fitted surface normals (MapperConfig.final_normal_fit)
     nodes: int = 0                  # the pose graph's key scans
     loop_edges: int = 0
 
@@ -254,7 +255,7 @@ class Explorer:
         res.loop_edges, res.nodes = self.mapper.graph.n_loops, len(self.mapper.graph)
         res.second_pass_kept, res.consistency = self.mapper.second_pass_kept, self.mapper.consistency_scores
         res.axes_residual, res.axes_applied = self.mapper.axes_residual, self.mapper.axes_applied
-        res.headings_remapped = self.mapper.headings_remapped
+        res.headings_remapped, res.normals_fitted = self.mapper.headings_remapped, self.mapper.normals_fitted
         final = self.mapper.scan_poses()
         if len(final) == len(res.truth_poses):  # every scan kept (agv map's mapper keeps them all)
             res.final_poses = [tuple(map(float, p)) for p in final]

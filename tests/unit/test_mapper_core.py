@@ -22,8 +22,10 @@ from services.mapper.core import (
     axis_rotation,
     compose,
     face_offsets,
+    fitted_normals,
     inverse,
     lattice_margin,
+    scan_points,
     trace_cells,
 )
 
@@ -289,8 +291,9 @@ def test_the_heading_filter_learns_a_constant_drift():
 
 def test_the_second_pass_fits_the_drift_and_keeps_the_more_consistent_map():
     """The drifting drive of the test above, mapped with second_pass: the fitted drift is the
-    odometry's 0.5 deg/s, and finalize keeps the map whose scans fit it best."""
-    mp = Mapper(MapperConfig(second_pass=True))
+    odometry's 0.5 deg/s, and finalize keeps the map whose scans fit it best (its last drawing,
+    with fitted normals, off: that map is another one, test_finalize_draws_the_final_map_...)."""
+    mp = Mapper(MapperConfig(second_pass=True, final_normal_fit=0))
     rng = np.random.default_rng(0)
     truth = odom = (1.0, -1.6, 0.0)
     dt, drift = 0.1, math.radians(0.5)
@@ -579,3 +582,70 @@ def test_remapping_needs_the_whole_log() -> None:
     before = mp.graph.poses.copy()
     mp._remap_at_headings(math.radians(0.05))
     assert not mp.headings_remapped and np.array_equal(mp.graph.poses, before)
+
+
+# ---------------------------------------------------------------------------- fitted normals
+def _normal_errors(ranges: np.ndarray, cfg: MapperConfig) -> np.ndarray:
+    """Degrees between each return's normal (its hit_depth move) and the wall x = const's (+x)."""
+    _, pts, end = scan_points(ranges, ANGLES, cfg)
+    n = (pts - end) / cfg.hit_depth
+    return np.degrees(np.arccos(np.clip(n[:, 0], -1.0, 1.0)))
+
+
+def testfitted_normals_follow_a_noisy_wall_where_the_chord_turns() -> None:
+    """A wall 2 m ahead, 1 cm of range noise (the sim's), 20 scans. The chord between the +-1
+    neighbours is 17-35 mm long here, against 14 mm of noise across it: its normal is off by
+    8.5 degrees p50 and 43 p95. A line through 21 returns (a 0.5 m stretch of wall at 2 m, 10 mm
+    noise: slope std ~ 0.01 sqrt(12 / 21) / 0.18 m = 2.5 degrees at the worst view, less where the
+    view is oblique) is off by under 3 degrees p95. The fan's last 10 beams each side, without a
+    full window, keep the chord."""
+    rng = np.random.default_rng(0)
+    chord, fitted = [], []
+    for _ in range(20):
+        r = np.where(np.abs(ANGLES) < math.radians(70), 2.0 / np.cos(ANGLES), np.inf)
+        r = r + rng.normal(0.0, 0.01, r.shape)
+        chord.append(_normal_errors(r, MapperConfig()))
+        fitted.append(_normal_errors(r, MapperConfig(normal_fit=10)))
+    chord, fitted = np.concatenate(chord), np.concatenate(fitted)
+    assert np.percentile(chord, 50) > 5 and np.percentile(chord, 95) > 30
+    assert np.percentile(fitted, 50) < 1 and np.percentile(fitted, 95) < 3
+    # with normal_fit 0 (the live map's) the marks are the chord's, as before
+    assert np.array_equal(scan_points(r, ANGLES, MapperConfig(normal_fit=0))[1], scan_points(r, ANGLES, MapperConfig())[1])
+
+
+def testfitted_normals_leave_a_corner_to_the_chord() -> None:
+    """A corner 2 m ahead and 0.5 m to the left: the windows that straddle it do not fit one line
+    (rms over 15 mm), so none of them gets a normal between the two walls' (a blend would be 14-45
+    degrees off both); every fitted normal is within 10 degrees of one wall's (the worst are on the
+    near wall, 0.5 m away, where 21 beams span 9 cm: 0.01 sqrt(12 / 21) / 0.09 m = 4.8 degrees
+    std), and the returns next to the corner have none."""
+    rng = np.random.default_rng(1)
+    c, s = np.cos(ANGLES), np.sin(ANGLES)
+    with np.errstate(divide="ignore"):
+        r = np.minimum(np.where(c > 1e-9, 2.0 / c, np.inf), np.where(s > 1e-9, 0.5 / s, np.inf))
+    r = r + rng.normal(0.0, 0.01, r.shape)
+    px, py = r * c, r * s
+    idx = np.arange(len(r))
+    has, nx, ny = fitted_normals(px, py, np.isfinite(r), idx, 10, 0.6, 0.015)
+    ex = np.degrees(np.arccos(np.clip(np.abs(nx), -1.0, 1.0)))
+    ey = np.degrees(np.arccos(np.clip(np.abs(ny), -1.0, 1.0)))
+    assert has.sum() > 200
+    assert np.minimum(ex, ey)[has].max() < 10
+    corner = int(np.argmin(np.abs(ANGLES - math.atan2(0.5, 2.0))))
+    assert not has[corner - 3:corner + 4].any()
+
+
+def test_finalize_draws_the_final_map_withfitted_normals() -> None:
+    """agv map's run (the whole log kept): finalize's last drawing marks along fitted normals, at
+    the same poses; the live map (and so the exploration) keeps the chord's. Without the whole log
+    (the long-running node) or with final_normal_fit 0, the map stays as it was drawn."""
+    mp = Mapper(MapperConfig(site_axes=None, second_pass=True))
+    _room_drive(mp, steps=200)
+    assert mp.grid is not None and mp.grid.cfg.normal_fit == 0
+    mp.finalize()
+    assert mp.normals_fitted and mp.grid.cfg.normal_fit == MapperConfig().final_normal_fit == 10
+    off = Mapper(MapperConfig(site_axes=None, second_pass=True, final_normal_fit=0))
+    _room_drive(off, steps=200)
+    off.finalize()
+    assert not off.normals_fitted and off.grid is not None and off.grid.cfg.normal_fit == 0
+    assert np.allclose(off.scan_poses(), mp.scan_poses())
