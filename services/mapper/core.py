@@ -236,9 +236,10 @@ def scan_points(ranges: np.ndarray, angles: np.ndarray, cfg: MapperConfig, range
 
     The surface's normal at a return comes from its two neighbours' returns (when both are within
     ``normal_gap`` of it), or with ``normal_fit`` from a line through the returns round it
-    (fitted_normals; the final map's); the point moves along that normal, away from the robot, so a wall seen at
-    a grazing angle is marked in its own cells, not half the time in the free cell before its
-    face (a move along the ray would barely enter it). Without neighbours it moves along the ray.
+    (fitted_normals; the final map's). The point moves along that normal, away from the robot, so a
+    wall seen at a grazing angle is marked in its own cells, not half the time in the free cell
+    before its face (a move along the ray would barely enter it). Without neighbours it moves along
+    the ray.
     Returns (index of the beam, points [k, 2], trace end [k, 2]: where the free cells stop)."""
     r = np.asarray(ranges, np.float64)
     a = np.asarray(angles, np.float64)
