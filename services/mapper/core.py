@@ -1241,7 +1241,7 @@ class Mapper:
             self._site_axes(self.cfg.site_axes)
             if self.axes_applied and self.cfg.site_axes.remap_theta > 0:
                 self._remap_at_headings(self.cfg.site_axes.remap_theta)
-        if self.cfg.final_normal_fit and self.grid is not None and self._log and len(self._log) == len(self._scans):
+        if self.cfg.final_normal_fit and self.grid is not None and self._whole_log:
             # the final map's marks along fitted normals (fitted_normals); the live map keeps the
             # +-1 chord, so the exploration does not change with it
             self._rebuild(replace(self.cfg, normal_fit=self.cfg.final_normal_fit))
@@ -1317,6 +1317,18 @@ class Mapper:
                 vals.append(float(f.value(x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]).mean()))
         return float(np.mean(vals)) if vals else 0.0
 
+    @property
+    def _whole_log(self) -> bool:
+        """Every logged scan kept against its node (agv map's mapper), so the log can be mapped again
+        and the map drawn from all of it; the long-running node keeps a few scans per node."""
+        return bool(self._log) and len(self._log) == len(self._scans)
+
+    def _pass_config(self, **changes) -> MapperConfig:
+        """The config of a pass over the log inside finalize: this one's, less finalize's own steps
+        (they run once, on the pass that is kept)."""
+        return replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None, final_normal_fit=0,
+                       **changes)
+
     def _second_pass(self) -> None:
         """Map every scan again with the heading filter, started from the drift this run's
         estimates show, and keep whichever map explains its scans better (``consistency``). Where
@@ -1324,8 +1336,7 @@ class Mapper:
         held it already (an open warehouse) the first map stays."""
         if not self.cfg.loop_closure:
             return
-        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None, final_normal_fit=0,
-                      heading_filter=HeadingFilterConfig(drift=self.fitted_drift()))
+        cfg = self._pass_config(heading_filter=HeadingFilterConfig(drift=self.fitted_drift()))
         other = Mapper(cfg, clock=self.clock)
         for stamp, odom, ranges, angles, range_min, _ in self._log:
             other.update(stamp, odom, ranges, angles, range_min)
@@ -1355,11 +1366,10 @@ class Mapper:
         mapped once more by a fresh mapper whose prediction is the odometry's own increments
         turned by each scan's corrected heading, with that heading as the match's prior (std
         ``theta_std``), and its map is the final one."""
-        if not self._log or len(self._log) != len(self._scans):
-            return  # a long-running node keeps a few scans per node, not the whole log
+        if not self._whole_log:
+            return
         heads = self.scan_poses()[:, 2]
-        cfg = replace(self.cfg, second_pass=False, fit_surface_margin=False, site_axes=None, final_normal_fit=0,
-                      heading_filter=None, prior_theta=theta_std)
+        cfg = self._pass_config(heading_filter=None, prior_theta=theta_std)
         other = Mapper(cfg, clock=self.clock)
         pred: tuple[float, float, float] | None = None
         last_odom = self._log[0][1]
